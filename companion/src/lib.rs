@@ -1,0 +1,1 @@
+//! The companion computer's library: what the flight binary and the training tools share.
