@@ -1,8 +1,13 @@
 //! `companion`: the binary for the UAV's companion computer. Today: `companion detect`, the
-//! Landing Vision System on image files. See `companion --help`.
+//! Landing Vision System on image files, and `companion check`, a policy file's contract, latency
+//! and action. See `companion --help`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::Context;
+use companion::policy::{Policy, ACTION_FRAME, INPUT_NAME, OUTPUT_NAME};
 
 use clap::{Parser, Subcommand};
 use lvs::marker::MARKER_SIDE_M;
@@ -34,6 +39,90 @@ enum Command {
         #[arg(required = true)]
         images: Vec<PathBuf>,
     },
+    /// Load a policy file (ONNX) as the flight would: print its contract and the latency of one
+    /// action, and with --obs the action for that observation as a last JSON line
+    /// {"action":[..],"velocity_ned_m_s":[..]}.
+    Check {
+        /// The policy file (ONNX with the landing contract in its metadata_props).
+        #[arg(long)]
+        policy: PathBuf,
+        /// One observation, comma-separated, in the order of the policy's layout.
+        #[arg(long, allow_hyphen_values = true)]
+        obs: Option<String>,
+        /// Runs of the policy for the latency figures.
+        #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u32).range(1..))]
+        runs: u32,
+    },
+}
+
+/// The values of `--obs`.
+fn parse_obs(text: &str) -> anyhow::Result<Vec<f32>> {
+    text.split(',')
+        .enumerate()
+        .map(|(i, v)| {
+            v.trim()
+                .parse::<f32>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .with_context(|| format!("--obs: value {i} ({:?}) is not a finite number", v.trim()))
+        })
+        .collect()
+}
+
+fn check(path: &Path, obs: Option<String>, runs: u32) -> anyhow::Result<bool> {
+    let obs = obs.as_deref().map(parse_obs).transpose()?;
+    let policy = Policy::load(path)?;
+    let c = policy.contract();
+    let n = c.layout.n_values();
+    let s = c.action_scale_m_s;
+    println!("policy: {}", path.display());
+    println!(
+        "layout: {} ({n} values: {})",
+        c.layout.name(),
+        c.layout.fields().join(", ")
+    );
+    println!("input: {INPUT_NAME} [1, {n}] f32 (the file declares [batch, {n}])");
+    println!("output: {OUTPUT_NAME} [1, 3] f32, tanh, (north, east, down) in {ACTION_FRAME}");
+    println!(
+        "action scale: {},{},{} m/s (velocity_ned_m_s = clamp(action, -1, 1) * scale)",
+        s[0], s[1], s[2]
+    );
+    println!("control rate: {} Hz", c.control_rate_hz);
+    println!(
+        "camera: {}x{} px, {} deg horizontal field of view",
+        c.camera_width_px, c.camera_height_px, c.camera_fov_deg
+    );
+    println!("marker: {} m side", c.marker_side_m);
+    if c.provenance.is_empty() {
+        println!("provenance: none");
+    }
+    for (k, v) in &c.provenance {
+        println!("provenance.{k}: {v}");
+    }
+    let action = obs.as_deref().map(|o| policy.act(o)).transpose()?;
+    let probe = obs.unwrap_or_else(|| vec![0.5; n]);
+    let mut times_us = Vec::with_capacity(runs as usize);
+    for _ in 0..runs {
+        let t0 = Instant::now();
+        policy.act(&probe)?;
+        times_us.push(t0.elapsed().as_secs_f64() * 1e6);
+    }
+    times_us.sort_by(f64::total_cmp);
+    let quantile = |q: f64| times_us[((times_us.len() - 1) as f64 * q).round() as usize];
+    println!(
+        "latency of act: median {:.1} us, p99 {:.1} us, max {:.1} us over {runs} runs",
+        quantile(0.5),
+        quantile(0.99),
+        quantile(1.0)
+    );
+    if let Some(action) = action {
+        let line = serde_json::json!({
+            "action": action,
+            "velocity_ned_m_s": c.velocity_ned_m_s(action),
+        });
+        println!("{line}");
+    }
+    Ok(true)
 }
 
 fn detect(marker: PathBuf, marker_side_m: f64, images: Vec<PathBuf>) -> anyhow::Result<bool> {
@@ -77,6 +166,7 @@ fn main() -> ExitCode {
             marker_side_m,
             images,
         } => detect(marker, marker_side_m, images),
+        Command::Check { policy, obs, runs } => check(&policy, obs, runs),
     };
     match result {
         Ok(true) => ExitCode::SUCCESS,

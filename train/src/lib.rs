@@ -1,1 +1,3 @@
 //! Training of the landing policy (TD3, SAC, Land-ACL) on the in-process simulator: issue 4.
+
+pub mod onnx;
