@@ -195,45 +195,45 @@ where
 /// Why a policy cannot be loaded or run. Each message is one line and names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyError {
-    #[error("cannot read policy {}: {source}", path.display())]
+    #[error("cannot read policy {}: {source}", .path.display())]
     Io {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("not an ONNX model: {}: {reason}", path.display())]
+    #[error("not an ONNX model: {}: {reason}", .path.display())]
     NotOnnx { path: PathBuf, reason: String },
     /// A contract key is missing or wrong. `path` is empty when the metadata came from no file.
-    #[error("{}metadata {key}: {reason}", at(path))]
+    #[error("{}metadata {key}: {reason}", at(.path))]
     Metadata {
         path: PathBuf,
         key: String,
         reason: String,
     },
-    #[error("{}: {what}: expected {expected}, found {found}", path.display())]
+    #[error("{}: {what}: expected {expected}, found {found}", .path.display())]
     Shape {
         path: PathBuf,
         what: String,
         expected: String,
         found: String,
     },
-    #[error("{}: tract cannot load the model: {reason}", path.display())]
+    #[error("{}: tract cannot load the model: {reason}", .path.display())]
     Load { path: PathBuf, reason: String },
-    #[error("{}: observation has {found} values, the layout {layout} needs {expected}", path.display())]
+    #[error("{}: observation has {found} values, the layout {layout} needs {expected}", .path.display())]
     ObsLength {
         path: PathBuf,
         layout: &'static str,
         expected: usize,
         found: usize,
     },
-    #[error("{}: observation value {index} ({field}) is not finite", path.display())]
+    #[error("{}: observation value {index} ({field}) is not finite", .path.display())]
     NonFiniteObs {
         path: PathBuf,
         index: usize,
         field: &'static str,
     },
-    #[error("{}: running the model failed: {reason}", path.display())]
+    #[error("{}: running the model failed: {reason}", .path.display())]
     Run { path: PathBuf, reason: String },
-    #[error("{}: non-finite action {action:?}", path.display())]
+    #[error("{}: non-finite action {action:?}", .path.display())]
     NonFinite { path: PathBuf, action: [f32; 3] },
 }
 

@@ -77,7 +77,7 @@ pub enum ExportError {
     Shape(String),
     #[error("reading a candle tensor: {0}")]
     Candle(#[from] candle_core::Error),
-    #[error("cannot write {}: {source}", path.display())]
+    #[error("cannot write {}: {source}", .path.display())]
     Io {
         path: PathBuf,
         source: std::io::Error,
