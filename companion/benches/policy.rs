@@ -34,7 +34,11 @@ fn main() {
     };
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let inputs: Vec<Vec<f32>> = (0..1024)
-        .map(|_| (0..layout.n_values()).map(|_| rng.random_range(0.0..1.0)).collect())
+        .map(|_| {
+            (0..layout.n_values())
+                .map(|_| rng.random_range(0.0..1.0))
+                .collect()
+        })
         .collect();
     for hidden in [64, 256] {
         let mlp = Mlp::seeded(

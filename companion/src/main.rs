@@ -64,7 +64,9 @@ fn parse_obs(text: &str) -> anyhow::Result<Vec<f32>> {
                 .parse::<f32>()
                 .ok()
                 .filter(|x| x.is_finite())
-                .with_context(|| format!("--obs: value {i} ({:?}) is not a finite number", v.trim()))
+                .with_context(|| {
+                    format!("--obs: value {i} ({:?}) is not a finite number", v.trim())
+                })
         })
         .collect()
 }

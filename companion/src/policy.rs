@@ -71,7 +71,10 @@ impl Contract {
         let s = self.action_scale_m_s;
         let mut out = vec![
             (keys::LAYOUT, self.layout.name().to_string()),
-            (keys::ACTION_SCALE_M_S, format!("{},{},{}", s[0], s[1], s[2])),
+            (
+                keys::ACTION_SCALE_M_S,
+                format!("{},{},{}", s[0], s[1], s[2]),
+            ),
             (keys::ACTION_FRAME, ACTION_FRAME.to_string()),
             (keys::CONTROL_RATE_HZ, self.control_rate_hz.to_string()),
             (keys::CAMERA_WIDTH_PX, self.camera_width_px.to_string()),
@@ -105,7 +108,10 @@ impl Contract {
             let known: Vec<_> = ObservationLayout::ALL.iter().map(|l| l.name()).collect();
             PolicyError::metadata(
                 keys::LAYOUT,
-                format!("unknown layout {layout_name:?} (known: {})", known.join(", ")),
+                format!(
+                    "unknown layout {layout_name:?} (known: {})",
+                    known.join(", ")
+                ),
             )
         })?;
         let frame = get(keys::ACTION_FRAME)?;
@@ -140,7 +146,10 @@ impl Contract {
             if v.is_finite() && v > 0.0 {
                 Ok(v)
             } else {
-                Err(PolicyError::metadata(key, format!("{v} must be finite and > 0")))
+                Err(PolicyError::metadata(
+                    key,
+                    format!("{v} must be finite and > 0"),
+                ))
             }
         };
         let pixels = |key: &str| -> Result<u32, PolicyError> {
@@ -291,7 +300,11 @@ impl Policy {
         let proto = onnx
             .proto_model_for_read(&mut bytes.as_slice())
             .map_err(|e| not_onnx(format!("{e:#}")))?;
-        let graph = match (&proto.graph, proto.ir_version, proto.opset_import.is_empty()) {
+        let graph = match (
+            &proto.graph,
+            proto.ir_version,
+            proto.opset_import.is_empty(),
+        ) {
             (Some(graph), 1.., false) => graph,
             _ => return Err(not_onnx("no graph, IR version or opset".into())),
         };
@@ -562,7 +575,11 @@ mod tests {
             let changed: Vec<_> = meta
                 .iter()
                 .map(|(k, v)| {
-                    let v = if k == key { value.to_string() } else { v.clone() };
+                    let v = if k == key {
+                        value.to_string()
+                    } else {
+                        v.clone()
+                    };
                     (k.clone(), v)
                 })
                 .collect();
