@@ -1,3 +1,16 @@
 //! The companion computer's library: what the flight binary and the training tools share.
+//!
+//! A core plus parts, as MAVSDK: [`link`] owns the MAVLink connection ([`address`]), the
+//! heartbeat watchdog, commands and the telemetry cache; [`offboard`] streams setpoints through
+//! it. [`camera`] brings frames in; [`policy`] runs the ONNX actor; [`control`] is one period
+//! from frame to velocity; [`supervisor`] holds the flight's thresholds and decides each period
+//! without I/O; [`flight`] is the state machine of the flight binary.
 
+pub mod address;
+pub mod camera;
+pub mod control;
+pub mod flight;
+pub mod link;
+pub mod offboard;
 pub mod policy;
+pub mod supervisor;

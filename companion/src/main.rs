@@ -1,6 +1,7 @@
-//! `companion`: the binary for the UAV's companion computer. Today: `companion detect`, the
-//! Landing Vision System on image files, and `companion check`, a policy file's contract, latency
-//! and action. See `companion --help`.
+//! `companion`: the binary for the UAV's companion computer. Without a subcommand it flies the
+//! landing (`companion::flight`); `companion detect` runs the Landing Vision System on image
+//! files, `companion check` shows a policy file's contract, latency and action. See
+//! `companion --help`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -17,11 +18,15 @@ use lvs::{DetectorParams, LandingVisionSystem, MarkerTemplate};
 #[derive(Debug, Parser)]
 #[command(
     version,
-    about = "Vision-based landing on a moving ground vehicle: the companion computer binary"
+    about = "Vision-based landing on a moving ground vehicle: the companion computer binary",
+    args_conflicts_with_subcommands = true
 )]
 struct Cli {
     #[command(subcommand)]
-    command: Command,
+    command: Option<Command>,
+    /// Without a subcommand: fly the landing (or --dry-run).
+    #[command(flatten)]
+    fly: companion::flight::FlyArgs,
 }
 
 #[derive(Debug, Subcommand)]
@@ -160,15 +165,37 @@ fn detect(marker: PathBuf, marker_side_m: f64, images: Vec<PathBuf>) -> anyhow::
     Ok(all_read)
 }
 
+/// Flies (or dry-runs), prints the summary as one JSON line on stdout.
+fn fly(args: &companion::flight::FlyArgs) -> ExitCode {
+    let result = companion::flight::init_tracing(args.log_dir.as_deref())
+        .and_then(|()| companion::flight::run(args));
+    match result {
+        Ok(summary) => {
+            println!("{}", serde_json::to_string(&summary).unwrap_or_default());
+            if summary.succeeded() {
+                ExitCode::SUCCESS
+            } else {
+                eprintln!("companion: error: {}: {}", summary.outcome, summary.detail);
+                ExitCode::FAILURE
+            }
+        }
+        Err(e) => {
+            eprintln!("companion: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Detect {
+        None => return fly(&cli.fly),
+        Some(Command::Detect {
             marker,
             marker_side_m,
             images,
-        } => detect(marker, marker_side_m, images),
-        Command::Check { policy, obs, runs } => check(&policy, obs, runs),
+        }) => detect(marker, marker_side_m, images),
+        Some(Command::Check { policy, obs, runs }) => check(&policy, obs, runs),
     };
     match result {
         Ok(true) => ExitCode::SUCCESS,

@@ -1,0 +1,74 @@
+//! One control period from a camera frame to a velocity setpoint: the LVS, the observation of
+//! the policy's layout, the policy, and the action's scaling into a NED velocity — what training
+//! does in process, so the policy sees in flight what it saw in training.
+
+use image::GrayImage;
+use lvs::{LandingVisionSystem, LvsOutput};
+
+use crate::policy::{Contract, Policy, PolicyError};
+
+/// What one period produced.
+#[derive(Debug)]
+pub struct Step {
+    pub lvs: LvsOutput,
+    /// The policy's raw action (tanh range), or why it failed.
+    pub action: Result<[f32; 3], PolicyError>,
+    /// The action scaled by the contract into a velocity, NED, m/s (before PX4's limits).
+    pub velocity_ned_m_s: Option<[f32; 3]>,
+}
+
+/// The LVS and the policy with the observation buffer between them.
+pub struct ControlStep {
+    lvs: LandingVisionSystem,
+    policy: Policy,
+    observation: Vec<f32>,
+}
+
+impl ControlStep {
+    pub fn new(lvs: LandingVisionSystem, policy: Policy) -> Self {
+        let n = policy.contract().layout.n_values();
+        Self {
+            lvs,
+            policy,
+            observation: Vec::with_capacity(n),
+        }
+    }
+
+    pub fn contract(&self) -> &Contract {
+        self.policy.contract()
+    }
+
+    pub fn policy(&self) -> &Policy {
+        &self.policy
+    }
+
+    /// Forgets the flight so far (the LVS's memory), as at the start of an episode.
+    pub fn reset(&mut self) {
+        self.lvs.reset();
+    }
+
+    /// The observation of the last step.
+    pub fn observation(&self) -> &[f32] {
+        &self.observation
+    }
+
+    /// Runs the period on `frame` with the rangefinder's distance (m) and the velocity estimate
+    /// (NED, m/s) of now.
+    pub fn step(&mut self, frame: &GrayImage, range_m: f32, velocity_ned_m_s: [f32; 3]) -> Step {
+        let lvs = self.lvs.process(frame);
+        let contract = self.policy.contract();
+        contract
+            .layout
+            .observe(&lvs.state, range_m, velocity_ned_m_s, &mut self.observation);
+        let action = self.policy.act(&self.observation);
+        let velocity_ned_m_s = action
+            .as_ref()
+            .ok()
+            .map(|a| self.policy.contract().velocity_ned_m_s(*a));
+        Step {
+            lvs,
+            action,
+            velocity_ned_m_s,
+        }
+    }
+}

@@ -1,0 +1,365 @@
+"""End-to-end: the real `companion` flying the real `sitl` over real UDP (MAVLink on the onboard
+link, the LVSF camera stream), watched from the GCS link with pymavlink.
+
+Policies: `export_random` (a seeded random actor with a full contract) and a *hover* policy made
+from it by zeroing its last layer (tanh(0) = 0: it commands zero velocity, so the vehicle holds
+over the marker and the failsafe tests see only what they inject). The landing tests fly the
+shipped policy, `LANDING_POLICY` or models/land-acl-td3.onnx, and are skipped until it exists.
+"""
+
+import json
+import os
+import socket
+import subprocess
+import threading
+import time
+
+import numpy as np
+import onnx
+import pytest
+from onnx import numpy_helper
+from pymavlink import mavutil
+
+from conftest import COMPANION_BIN, HOLD, LAND, OFFBOARD, ROOT, M, wall
+from test_policy import assert_one_error_line, export_random
+
+LANDING_POLICY = os.environ.get("LANDING_POLICY", str(ROOT / "models" / "land-acl-td3.onnx"))
+POSCTL = 3 << 16
+# Low enough that the LVS finds the marker from the hover (the UGV waits 1.5 m north of home
+# until the UAV reaches 3.5 m, which these tests never do).
+HOVER_ALT_M = "1.5"
+
+
+@pytest.fixture(scope="module")
+def random_policy(tmp_path_factory):
+    return export_random(tmp_path_factory.mktemp("policy") / "random.onnx", seed=0)
+
+
+@pytest.fixture(scope="module")
+def hover_policy(random_policy, tmp_path_factory):
+    model = onnx.load(str(random_policy))
+    last = [t for t in model.graph.initializer if t.dims[0] == 3]
+    assert len(last) == 2, "the output layer's weight [3, n] and bias [3]"
+    for t in last:
+        t.CopyFrom(numpy_helper.from_array(np.zeros(list(t.dims), np.float32), t.name))
+    path = tmp_path_factory.mktemp("policy") / "hover.onnx"
+    onnx.save(model, str(path))
+    return path
+
+
+class Companion:
+    """A running `companion` on sitl instance `instance`: stdout is its summary line, stderr
+    goes to a file."""
+
+    def __init__(self, instance, out_dir, policy, *args, camera_port=None, env=None):
+        self.dir = out_dir / f"companion-{instance}"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.tlog = self.dir / "companion.tlog"
+        self._stderr = open(self.dir / "stderr.txt", "w")
+        cmd = [COMPANION_BIN, "--mavlink", f"udpin:127.0.0.1:{14540 + instance}",
+               "--camera", f"udp:127.0.0.1:{camera_port or 5600 + instance}",
+               "--policy", str(policy), "--marker", str(ROOT / "models" / "marker.png"),
+               "--tlog", str(self.tlog), "--log-dir", str(self.dir), *args]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._stderr, text=True,
+                                     cwd=ROOT, env={**os.environ, **(env or {})})
+
+    def wait(self, timeout_s):
+        try:
+            out, _ = self.proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            out, _ = self.proc.communicate()
+            pytest.fail(f"companion did not exit in {timeout_s:.0f} s; stderr:\n{self.stderr()[-3000:]}")
+        self._stderr.close()
+        lines = [line for line in out.splitlines() if line.strip()]
+        summary = json.loads(lines[-1]) if lines else None
+        return self.proc.returncode, summary
+
+    def stderr(self):
+        self._stderr.flush()
+        return (self.dir / "stderr.txt").read_text()
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        if not self._stderr.closed:
+            self._stderr.close()
+
+
+@pytest.fixture
+def start_companion(tmp_path):
+    started = []
+
+    def start(*args, **kwargs):
+        c = Companion(*args, **kwargs)
+        started.append(c)
+        return c
+
+    yield start
+    for c in started:
+        c.close()
+
+
+class Gcs:
+    """pymavlink on sitl's GCS link (18570+i), with a 1 Hz heartbeat like a ground station."""
+
+    def __init__(self, instance):
+        self.mav = mavutil.mavlink_connection(f"udpout:127.0.0.1:{18570 + instance}",
+                                              source_system=255, source_component=190)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+        self._thread.start()
+
+    def _beat(self):
+        while not self._stop.is_set():
+            self.mav.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            self._stop.wait(0.25)
+
+    def heartbeat(self, condition, sim_timeout_s):
+        deadline = time.monotonic() + wall(sim_timeout_s)
+        while time.monotonic() < deadline:
+            m = self.mav.recv_match(type="HEARTBEAT", blocking=True, timeout=0.1)
+            if m is not None and m.get_srcSystem() == 1 and m.get_srcComponent() == 1 and condition(m):
+                return m
+        return None
+
+    def wait_mode(self, custom_mode, sim_timeout_s):
+        return self.heartbeat(lambda m: m.custom_mode == custom_mode, sim_timeout_s)
+
+    def local_position(self, sim_timeout_s=3.0):
+        deadline = time.monotonic() + wall(sim_timeout_s)
+        while time.monotonic() < deadline:
+            m = self.mav.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=0.1)
+            if m is not None and m.get_srcSystem() == 1:
+                return m
+        return None
+
+    def set_mode(self, custom_mode):
+        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        self.mav.mav.command_long_send(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, main, sub, 0, 0, 0, 0)
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(timeout=1)
+        self.mav.close()
+
+
+@pytest.fixture
+def gcs_for():
+    opened = []
+
+    def open_(instance):
+        g = Gcs(instance)
+        opened.append(g)
+        return g
+
+    yield open_
+    for g in opened:
+        g.close()
+
+
+class CameraRelay:
+    """Forwards sitl's camera datagrams to the companion until cut: the camera cable unplugged
+    mid-flight, with sitl and its world untouched."""
+
+    def __init__(self, to_port):
+        self.rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.rx.bind(("127.0.0.1", 0))
+        self.rx.settimeout(0.1)
+        self.port = self.rx.getsockname()[1]
+        self.to = ("127.0.0.1", to_port)
+        self.tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.forwarding = threading.Event()
+        self.forwarding.set()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                data = self.rx.recv(65536)
+            except socket.timeout:
+                continue
+            if self.forwarding.is_set():
+                self.tx.sendto(data, self.to)
+
+    def cut(self):
+        self.forwarding.clear()
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(timeout=1)
+        self.rx.close()
+        self.tx.close()
+
+
+def tlog_messages(path):
+    """(source system, source component, type) of every frame in a tlog."""
+    log = mavutil.mavlink_connection(str(path))
+    out = []
+    while True:
+        m = log.recv_match()
+        if m is None:
+            break
+        if m.get_type() != "BAD_DATA":
+            out.append((m.get_srcSystem(), m.get_srcComponent(), m.get_type()))
+    log.close()
+    return out
+
+
+COMMANDS_AND_SETPOINTS = {"COMMAND_LONG", "COMMAND_INT", "SET_MODE", "SET_POSITION_TARGET_LOCAL_NED",
+                          "SET_POSITION_TARGET_GLOBAL_INT", "SET_ATTITUDE_TARGET"}
+
+
+def test_dry_run_runs_the_pipeline_and_sends_no_setpoint_or_command(start_sitl, start_companion, tmp_path,
+                                                                  random_policy):
+    sitl_tlog = tmp_path / "sitl.tlog"
+    s = start_sitl("--scenario", "a", "--log", str(sitl_tlog), connect=False)
+    c = start_companion(s.instance, tmp_path, random_policy, "--dry-run", "--dry-run-s", "4")
+    rc, summary = c.wait(wall(40))
+    assert rc == 0, c.stderr()[-3000:]
+    assert summary["event"] == "companion_summary"
+    assert (summary["outcome"], summary["dry_run"]) == ("dry_run", True)
+    assert summary["frames_processed"] >= 5, summary
+    assert summary["latency"]["median_us"] > 0
+    assert summary["armed"] is False
+    assert "would send this setpoint" in c.stderr()
+    time.sleep(0.5)  # sitl flushes its tlog every 250 ms
+    s.close()
+    seen_by_sitl = {t for (sys_id, comp, t) in tlog_messages(sitl_tlog) if (sys_id, comp) == (1, 191)}
+    assert seen_by_sitl == {"HEARTBEAT"}, "only the companion's own heartbeat reached the autopilot"
+    ours = {t for (sys_id, comp, t) in tlog_messages(c.tlog) if (sys_id, comp) == (1, 191)}
+    assert ours == {"HEARTBEAT"}
+    rows = (c.dir / "frames.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    assert len(rows) - 1 == summary["frames_processed"]
+    sent = header.index("sent")
+    assert all(r.split(",")[sent] == "0" for r in rows[1:])
+    assert all(r.split(",")[header.index("velocity_n_m_s")] != "" for r in rows[1:])
+
+
+@pytest.mark.parametrize("kind", ["not_onnx", "wrong_shape"])
+def test_a_bad_policy_is_refused_before_arming(start_sitl, start_companion, gcs_for, tmp_path, random_policy,
+                                               kind):
+    if kind == "not_onnx":
+        bad = tmp_path / "policy.onnx"
+        bad.write_text("this is not a model\n")
+        fragment = "not an ONNX model"
+    else:
+        # A 9-input network that declares the 13-value layout.
+        model = onnx.load(str(random_policy))
+        for p in model.metadata_props:
+            if p.key == "landing.layout":
+                p.value = "lvs9_alt_vel"
+        bad = tmp_path / "wrong_shape.onnx"
+        onnx.save(model, str(bad))
+        fragment = "13"
+    sitl_tlog = tmp_path / "sitl.tlog"
+    s = start_sitl("--log", str(sitl_tlog), connect=False)
+    gcs = gcs_for(s.instance)
+    c = start_companion(s.instance, tmp_path, bad, env={"RUST_LOG": "off"})
+    rc, summary = c.wait(wall(20))
+    assert summary is None, "no flight, no summary"
+    line = assert_one_error_line(subprocess.CompletedProcess([], rc, "", c.stderr()), "--policy", fragment)
+    assert str(bad) in line
+    assert gcs.heartbeat(lambda m: m.base_mode & 128, sim_timeout_s=2) is None, "never armed"
+    time.sleep(0.5)
+    s.close()
+    assert not [t for (_, _, t) in tlog_messages(sitl_tlog) if t in COMMANDS_AND_SETPOINTS]
+
+
+def fly_to_offboard(start_sitl, start_companion, gcs_for, tmp_path, policy, *args, camera_port=None,
+                    sitl_args=()):
+    """sitl + companion (hover altitude), returns them once OFFBOARD shows on the GCS link."""
+    s = start_sitl("--scenario", "a", *sitl_args, connect=False)
+    gcs = gcs_for(s.instance)
+    c = start_companion(s.instance, tmp_path, policy, "--takeoff-alt-m", HOVER_ALT_M, *args,
+                        camera_port=camera_port)
+    if gcs.wait_mode(OFFBOARD, sim_timeout_s=60) is None:
+        c.close()
+        pytest.fail(f"never reached OFFBOARD; companion stderr:\n{c.stderr()[-3000:]}")
+    return s, gcs, c
+
+
+def test_camera_stream_cut_mid_flight_engages_the_marker_lost_failsafe(start_sitl, start_companion, gcs_for,
+                                                                       tmp_path, hover_policy):
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    companion_camera_port = probe.getsockname()[1]
+    probe.close()
+    relay = CameraRelay(companion_camera_port)
+    try:
+        s, gcs, c = fly_to_offboard(start_sitl, start_companion, gcs_for, tmp_path, hover_policy,
+                                    "--marker-lost-hold-s", "1", "--marker-lost-abort-s", "4",
+                                    camera_port=companion_camera_port,
+                                    sitl_args=("--camera-addr", f"127.0.0.1:{relay.port}"))
+        # Hovering on the marker: the policy flies, no failsafe yet.
+        time.sleep(wall(1.5) - 1.0)
+        assert c.proc.poll() is None, c.stderr()[-3000:]
+        before = gcs.local_position()
+        assert before is not None
+        relay.cut()
+        # T1 (1 s): hold and climb at 0.5 m/s; T2 (4 s): Land.
+        highest_m, landing = -before.z, None
+        deadline = time.monotonic() + wall(12)
+        while landing is None and time.monotonic() < deadline:
+            m = gcs.mav.recv_match(type=["HEARTBEAT", "LOCAL_POSITION_NED"], blocking=True, timeout=0.1)
+            if m is None or m.get_srcSystem() != 1:
+                continue
+            if m.get_type() == "LOCAL_POSITION_NED":
+                highest_m = max(highest_m, -m.z)
+            elif m.custom_mode == LAND:
+                landing = m
+        assert landing is not None, "T2 hands over to Land"
+        rc, summary = c.wait(wall(10))
+    finally:
+        relay.close()
+    log = c.stderr()
+    assert rc != 0 and summary["outcome"] == "marker_lost", (summary, log[-3000:])
+    assert "holding and climbing" in log, "T1: hold and climb before T2"
+    assert "handed over to Land" in summary["detail"]
+    assert highest_m > -before.z + 0.5, f"climbed to reacquire: {-before.z:.2f} -> {highest_m:.2f} m"
+    assert summary["frames_processed"] > 0 and summary["detections"] > 0, "flown on the marker before the cut"
+
+
+def test_sitl_killed_the_companion_reports_the_lost_link_and_exits_non_zero(start_sitl, start_companion, gcs_for,
+                                                                           tmp_path, hover_policy):
+    s, gcs, c = fly_to_offboard(start_sitl, start_companion, gcs_for, tmp_path, hover_policy)
+    s.proc.kill()
+    started = time.monotonic()
+    rc, summary = c.wait(15)
+    assert rc != 0
+    assert summary["outcome"] == "link_lost", summary
+    assert "heartbeat lost" in summary["detail"]
+    assert time.monotonic() - started < 3.0 + 5.0, "the watchdog's 3 s, and the exit"
+    assert "companion: error: link_lost" in c.stderr()
+
+
+@pytest.mark.parametrize("mode", [HOLD, POSCTL], ids=["hold", "posctl"])
+def test_a_gcs_mode_change_is_respected(start_sitl, start_companion, gcs_for, tmp_path, hover_policy, mode):
+    s, gcs, c = fly_to_offboard(start_sitl, start_companion, gcs_for, tmp_path, hover_policy)
+    gcs.set_mode(mode)
+    rc, summary = c.wait(wall(10))
+    assert rc != 0 and summary["outcome"] == "yielded", summary
+    assert "does not switch back" in summary["detail"]
+    # The companion is gone and never fought the switch: the mode stays the GCS's.
+    assert gcs.wait_mode(mode, sim_timeout_s=2) is not None
+    assert gcs.heartbeat(lambda m: m.custom_mode != mode, sim_timeout_s=3) is None
+
+
+@pytest.mark.skipif(not os.path.exists(LANDING_POLICY),
+                    reason=f"the shipped policy {LANDING_POLICY} does not exist yet (issue 4); "
+                           "set LANDING_POLICY to fly another")
+@pytest.mark.parametrize("scenario,seed", [("a", 0), ("a", 1), ("a", 2), ("b", 0), ("b", 1), ("b", 2)])
+def test_the_policy_lands_on_the_moving_ugv(start_sitl, start_companion, tmp_path, scenario, seed):
+    s = start_sitl("--once", "--scenario", scenario, "--seed", str(seed), connect=False)
+    c = start_companion(s.instance, tmp_path, LANDING_POLICY)
+    rc, summary = c.wait(wall(150))
+    assert rc == 0 and summary["outcome"] == "landed", (summary, c.stderr()[-3000:])
+    assert s.proc.wait(timeout=wall(15)) == 0
+    time.sleep(0.2)
+    [event] = s.events
+    assert (event["outcome"], event["reason"]) == ("success", "landed_on_marker"), event
+    assert event["landing_distance_m"] <= 0.8
