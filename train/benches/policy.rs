@@ -3,7 +3,7 @@
 //! exported by `train::onnx::export` and loaded from disk as the flight loads them. Prints the
 //! median, p90, p99 and max over many calls after a warm-up.
 //!
-//! `cargo bench -p companion --bench policy`
+//! `cargo bench -p train --bench policy`
 
 use std::collections::BTreeMap;
 use std::hint::black_box;
