@@ -1,0 +1,676 @@
+//! The reinforcement-learning environment, in process (no sockets): the `sitl` world with its
+//! PX4-like controller, the simulated downward camera and the Landing Vision System, stepped at
+//! the control rate the companion flies.
+//!
+//! An episode is the paper's (section 4.1): the UAV takes off from home as PX4's AUTO.TAKEOFF
+//! flies it (the real `sitl` autopilot, MPC_TKO_SPEED ramp) to `takeoff_altitude_m`; the UGV
+//! starts when the UAV reaches it (as in `sitl`, within 0.1 m); from then on every step renders
+//! one frame, runs the LVS on it, builds the observation of the layout, and flies the action as
+//! a local-NED velocity setpoint (what OFFBOARD flies from SET_POSITION_TARGET_LOCAL_NED) for
+//! one control period. The world judges the end (`sitl::world::World::episode_end`): touchdown
+//! on the plate within the success radius is a success; touchdown elsewhere, loss of control,
+//! leaving the arena or `max_episode_s` after the UGV started are failures.
+//!
+//! Same spec, seed and actions give the same observations and rewards, bit for bit.
+
+use image::GrayImage;
+use lvs::layout::ObservationLayout;
+use lvs::state::{StateParams, STATE_LEN};
+use lvs::{DetectorParams, LandingVisionSystem, LvsOutput, MarkerTemplate};
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+use sitl::autopilot::{Autopilot, VehicleView};
+use sitl::camera::{Camera, CameraError, CameraParams};
+use sitl::params::Params;
+use sitl::world::{
+    EpisodeEnd, EpisodeSpec, Outcome, Scenario, TrajectorySetpoint, World, WorldParams,
+    RANGEFINDER_MAX_M,
+};
+
+/// Side of the marker image the camera draws and the LVS template is built from, pixels (the
+/// shipped `models/marker.png`, 1 mm per pixel).
+const MARKER_IMAGE_PX: u32 = 600;
+
+/// Longest take-off, simulated seconds: far more than the MPC_TKO_SPEED ramp needs to any
+/// altitude below the ceiling; a guard against a take-off that never completes.
+const MAX_TAKEOFF_S: f64 = 60.0;
+
+/// The reward of eqs. 5-6.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct RewardParams {
+    /// Reward of the step that ends in a success (default 100, eq. 5).
+    pub success: f32,
+    /// Reward of the step that ends in a failure, the timeout included (default -100, eq. 5).
+    pub failure: f32,
+    /// Subtracted from r_c on every other step, so that hovering never pays (default 2, eq. 5).
+    pub step_penalty: f32,
+    /// r_c (eq. 6) counts the cells of the 3x3 state whose value exceeds this (default 0: every
+    /// cell the marker's highlighted box covers any part of).
+    pub rc_cell_threshold: f32,
+}
+
+impl Default for RewardParams {
+    fn default() -> Self {
+        Self {
+            success: 100.0,
+            failure: -100.0,
+            step_penalty: 2.0,
+            rc_cell_threshold: 0.0,
+        }
+    }
+}
+
+impl RewardParams {
+    /// r_c of eq. 6, in [0, 1]: the share of the 9 state cells above `rc_cell_threshold`, when
+    /// the LVS found the marker in this frame; 0 when it did not. The state itself keeps the
+    /// last detection while the marker is lost (lost-target reuse), but the reward does not pay
+    /// for a marker the UAV no longer sees: losing track costs the full step penalty (paper,
+    /// section 4.1). Near the marker its box covers every cell (r_c = 1); from 3.5 m, centred,
+    /// it covers one to four.
+    pub fn r_c(&self, lvs: &LvsOutput) -> f32 {
+        if lvs.frames_since_detection != 0 {
+            return 0.0;
+        }
+        let above = lvs
+            .state
+            .iter()
+            .filter(|&&v| v > self.rc_cell_threshold)
+            .count();
+        above as f32 / STATE_LEN as f32
+    }
+
+    /// The reward of a step: eq. 5 with `end` the episode's end if this step ended it.
+    pub fn reward(&self, lvs: &LvsOutput, end: Option<&EpisodeEnd>) -> f32 {
+        match end.map(|e| e.outcome) {
+            Some(Outcome::Success) => self.success,
+            Some(Outcome::Failure) => self.failure,
+            None => self.r_c(lvs) - self.step_penalty,
+        }
+    }
+}
+
+/// Everything about the environment, with documented defaults.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnvParams {
+    /// Steps per simulated second (default 10). The companion processes one camera frame per
+    /// control step and streams one velocity setpoint per frame: 10 Hz is five times PX4's
+    /// 2 Hz offboard minimum, gives the LVS 100 ms per frame on the companion computer (an
+    /// acquisition costs 20-50 ms, tracking under 1 ms), and makes the 4-frame ghosting trail
+    /// span 0.4 s, in which the UGV (0.2-1 m/s) moves visibly. One frame is rendered per step.
+    pub control_rate_hz: f64,
+    /// The downward camera (default: `sitl`'s, 320x240, 120 deg). Its `rate_hz` is not used:
+    /// the env renders one frame per control step.
+    pub camera: CameraParams,
+    /// What the policy sees (default `lvs9`, the paper's 9 values).
+    #[serde(with = "layout_name")]
+    pub layout: ObservationLayout,
+    /// Velocity of a full-scale action (+-1) per axis (N, E, D), m/s (default [2, 2, 1]: within
+    /// PX4's MPC_XY_VEL_MAX of 12 and MPC_Z_VEL_MAX_DN of 1.5; the UGV's top speed is 1 m/s).
+    pub action_scale_m_s: [f32; 3],
+    /// Take-off altitude above home, m (default 3.5, paper section 4.1). The UGV starts when
+    /// the UAV reaches it: it replaces the spec's `ugv_start_altitude_m`.
+    pub takeoff_altitude_m: f64,
+    /// Time limit after the UGV starts, s (default 30: a landing from 3.5 m at 1 m/s needs
+    /// under 10); reaching it is a failure. It replaces the spec's `time_limit_s`.
+    pub max_episode_s: f64,
+    /// The reward (eqs. 5-6).
+    pub reward: RewardParams,
+    /// Seed of the camera's ground texture (tiling every 41 m) and sensor noise (default 0).
+    /// The texture is built once per env, since building one costs tens of milliseconds; the
+    /// noise restarts from this seed every episode.
+    pub camera_seed: u64,
+}
+
+impl Default for EnvParams {
+    fn default() -> Self {
+        Self {
+            control_rate_hz: 10.0,
+            camera: CameraParams::default(),
+            layout: ObservationLayout::Lvs9,
+            action_scale_m_s: [2.0, 2.0, 1.0],
+            takeoff_altitude_m: 3.5,
+            max_episode_s: 30.0,
+            reward: RewardParams::default(),
+            camera_seed: 0,
+        }
+    }
+}
+
+/// Serde for a layout as its name (`lvs9`, `lvs9_alt_vel`).
+mod layout_name {
+    use lvs::layout::ObservationLayout;
+    use serde::{de::Error, Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(layout: &ObservationLayout, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(layout.name())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<ObservationLayout, D::Error> {
+        let name = String::deserialize(d)?;
+        ObservationLayout::from_name(&name).ok_or_else(|| {
+            let known: Vec<_> = ObservationLayout::ALL.iter().map(|l| l.name()).collect();
+            D::Error::custom(format!(
+                "unknown layout `{name}` (known: {})",
+                known.join(", ")
+            ))
+        })
+    }
+}
+
+/// Why an environment cannot be built.
+#[derive(Debug, thiserror::Error)]
+pub enum EnvError {
+    #[error("control rate {0} Hz is not in (0, {max}] (the physics rate)", max = physics_rate_hz())]
+    ControlRate(f64),
+    #[error("camera: {0}")]
+    Camera(#[from] CameraError),
+    #[error("action scale {axis} = {value} m/s is not in (0, {limit}] (the PX4 limit {param})")]
+    ActionScale {
+        axis: &'static str,
+        value: f32,
+        limit: f64,
+        param: &'static str,
+    },
+    #[error("take-off altitude {0} m is not in (0.5, 15) m (above the plate, below the ceiling)")]
+    TakeoffAltitude(f64),
+    #[error("episode time limit {0} s is not a positive number")]
+    MaxEpisode(f64),
+    #[error("marker template: {0}")]
+    Marker(#[from] lvs::LvsError),
+}
+
+fn physics_rate_hz() -> f64 {
+    1.0 / sitl::world::IntegrationParameters::default().dt_s
+}
+
+impl EnvParams {
+    /// Checks every field against what the world, the camera and PX4's limits allow.
+    pub fn validate(&self) -> Result<(), EnvError> {
+        let rate = self.control_rate_hz;
+        if !(rate.is_finite() && rate > 0.0 && rate <= physics_rate_hz()) {
+            return Err(EnvError::ControlRate(rate));
+        }
+        self.camera.validate()?;
+        let px4 = Params::default();
+        use sitl::params::Param;
+        let xy_max = px4.get(Param::MpcXyVelMax);
+        let z_max = px4
+            .get(Param::MpcZVelMaxDn)
+            .min(px4.get(Param::MpcZVelMaxUp));
+        let limits = [
+            ("north", xy_max, "MPC_XY_VEL_MAX"),
+            ("east", xy_max, "MPC_XY_VEL_MAX"),
+            ("down", z_max, "MPC_Z_VEL_MAX_DN"),
+        ];
+        for (&value, (axis, limit, param)) in self.action_scale_m_s.iter().zip(limits) {
+            if !(value.is_finite() && value > 0.0 && f64::from(value) <= limit) {
+                return Err(EnvError::ActionScale {
+                    axis,
+                    value,
+                    limit,
+                    param,
+                });
+            }
+        }
+        let alt = self.takeoff_altitude_m;
+        if !(alt > 0.5 && alt < 15.0) {
+            return Err(EnvError::TakeoffAltitude(alt));
+        }
+        if !(self.max_episode_s.is_finite() && self.max_episode_s > 0.0) {
+            return Err(EnvError::MaxEpisode(self.max_episode_s));
+        }
+        Ok(())
+    }
+
+    /// Control period, s.
+    pub fn control_dt_s(&self) -> f64 {
+        1.0 / self.control_rate_hz
+    }
+
+    /// `spec` as this env flies it: the UGV starts at the take-off altitude and the time limit
+    /// is `max_episode_s`.
+    pub fn episode_spec(&self, spec: &EpisodeSpec) -> EpisodeSpec {
+        EpisodeSpec {
+            ugv_start_altitude_m: self.takeoff_altitude_m,
+            time_limit_s: self.max_episode_s,
+            ..spec.clone()
+        }
+    }
+
+    /// The velocity setpoint an action becomes, local NED m/s.
+    pub fn velocity_ned_m_s(&self, action: [f32; 3]) -> [f32; 3] {
+        // The policy contract's scaling, shared with the companion: see `companion::policy`.
+        velocity_command(&self.action_scale_m_s, action)
+    }
+}
+
+/// Each component clamped to [-1, 1] (a non-finite one counts as 0) times its scale.
+fn velocity_command(scale_m_s: &[f32; 3], action: [f32; 3]) -> [f32; 3] {
+    std::array::from_fn(|i| {
+        let a = if action[i].is_finite() {
+            action[i]
+        } else {
+            0.0
+        };
+        a.clamp(-1.0, 1.0) * scale_m_s[i]
+    })
+}
+
+/// The result of one control step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Step {
+    /// The observation after the step, in the env's layout.
+    pub obs: Vec<f32>,
+    /// Eq. 5: +100 on success, -100 on failure, else r_c - 2.
+    pub reward: f32,
+    /// The episode ended in this step (or before it).
+    pub done: bool,
+    /// How it ended, once it has: outcome, reason, landing distance.
+    pub end: Option<EpisodeEnd>,
+}
+
+/// The environment; see the [module docs](self).
+pub struct LandingEnv {
+    params: EnvParams,
+    world_params: WorldParams,
+    px4: Params,
+    camera: Camera,
+    /// The camera as built, cloned at every reset so the sensor noise restarts.
+    camera_at_start: Camera,
+    lvs: LandingVisionSystem,
+    world: World,
+    frame: GrayImage,
+    lvs_output: LvsOutput,
+    obs: Vec<f32>,
+    end: Option<EpisodeEnd>,
+}
+
+impl LandingEnv {
+    /// Builds the camera (ground texture, marker) and the LVS (marker template) once; the env
+    /// starts reset to scenario a, seed 0.
+    pub fn new(params: EnvParams) -> Result<LandingEnv, EnvError> {
+        params.validate()?;
+        let marker = lvs::marker::generate(MARKER_IMAGE_PX);
+        let camera = Camera::new(
+            params.camera,
+            marker.clone(),
+            lvs::marker::MARKER_SIDE_M,
+            params.camera_seed,
+        )?;
+        let template = MarkerTemplate::from_image(&marker, lvs::marker::MARKER_SIDE_M)?;
+        let lvs =
+            LandingVisionSystem::new(template, DetectorParams::default(), StateParams::default());
+        let world_params = WorldParams::default();
+        let spec = params.episode_spec(&Scenario::a().sample(0));
+        let mut env = LandingEnv {
+            world: World::new(&spec, &world_params, 0),
+            world_params,
+            px4: Params::default(),
+            camera_at_start: camera.clone(),
+            camera,
+            lvs,
+            frame: GrayImage::new(params.camera.width_px, params.camera.height_px),
+            lvs_output: LvsOutput {
+                state: [0.0; STATE_LEN],
+                detection: None,
+                frames_since_detection: 0,
+                tracked: false,
+            },
+            obs: Vec::with_capacity(params.layout.n_values()),
+            end: None,
+            params,
+        };
+        env.reset(&spec, 0);
+        Ok(env)
+    }
+
+    pub fn params(&self) -> &EnvParams {
+        &self.params
+    }
+
+    /// Length of an observation.
+    pub fn n_obs(&self) -> usize {
+        self.params.layout.n_values()
+    }
+
+    /// New episode: world from spec+seed, PX4-like takeoff to takeoff_altitude_m (the UGV
+    /// starts when the UAV reaches it, as in sitl), returns the first observation.
+    pub fn reset(&mut self, spec: &EpisodeSpec, seed: u64) -> Vec<f32> {
+        let spec = self.params.episode_spec(spec);
+        self.world = World::new(&spec, &self.world_params, seed);
+        self.end = None;
+        self.lvs.reset();
+        if self.params.camera.noise_std > 0.0 {
+            self.camera = self.camera_at_start.clone();
+        }
+        self.take_off();
+        self.observe();
+        self.obs.clone()
+    }
+
+    /// Arms and flies AUTO.TAKEOFF with sitl's autopilot, at the physics rate as sitl does,
+    /// until the UGV starts (or the world ends the episode first).
+    fn take_off(&mut self) {
+        let mut autopilot = Autopilot::new(1.0);
+        let dt_s = self.world_params.integration.dt_s;
+        let view = VehicleView::of(&self.world);
+        autopilot.arm_disarm(true, false, &view, &self.px4);
+        autopilot.takeoff(self.params.takeoff_altitude_m, 0.0, &view, &self.px4);
+        while !self.world.ugv_started()
+            && self.world.episode_end().is_none()
+            && self.world.t_s() < MAX_TAKEOFF_S
+        {
+            let view = VehicleView::of(&self.world);
+            let (setpoint, armed) = autopilot.update(&view, &self.px4, dt_s);
+            self.world.step(&setpoint, armed, dt_s);
+        }
+        self.end = self.world.episode_end();
+    }
+
+    /// Renders the frame, runs the LVS and builds the observation.
+    fn observe(&mut self) {
+        self.camera.render(&self.world, &mut self.frame);
+        self.lvs_output = self.lvs.process(&self.frame);
+        let range_m = self.world.rangefinder_m().unwrap_or(RANGEFINDER_MAX_M);
+        let v = self.world.uav_estimate().velocity_ned_m_s;
+        self.params.layout.observe(
+            &self.lvs_output.state,
+            range_m as f32,
+            [v.x as f32, v.y as f32, v.z as f32],
+            &mut self.obs,
+        );
+    }
+
+    /// One control period with action in [-1,1]^3 (tanh output), velocity setpoint through
+    /// the contract's scaling, the world stepped at its own physics rate. After the end, a step
+    /// changes nothing and returns the end again with reward 0.
+    pub fn step(&mut self, action: [f32; 3]) -> Step {
+        if self.end.is_some() {
+            return Step {
+                obs: self.obs.clone(),
+                reward: 0.0,
+                done: true,
+                end: self.end,
+            };
+        }
+        let v = self.params.velocity_ned_m_s(action);
+        let setpoint = TrajectorySetpoint::velocity(
+            Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])),
+            f64::NAN,
+        );
+        self.world.step(&setpoint, true, self.params.control_dt_s());
+        self.end = self.world.episode_end();
+        self.observe();
+        Step {
+            obs: self.obs.clone(),
+            reward: self
+                .params
+                .reward
+                .reward(&self.lvs_output, self.end.as_ref()),
+            done: self.end.is_some(),
+            end: self.end,
+        }
+    }
+
+    /// The world, for evaluation metrics and plots.
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// The last frame's LVS output (detection, state).
+    pub fn lvs_output(&self) -> &LvsOutput {
+        &self.lvs_output
+    }
+
+    /// The last rendered frame.
+    pub fn frame(&self) -> &GrayImage {
+        &self.frame
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sitl::world::EndReason;
+
+    fn env(layout: ObservationLayout) -> LandingEnv {
+        LandingEnv::new(EnvParams {
+            layout,
+            ..EnvParams::default()
+        })
+        .expect("default params are valid")
+    }
+
+    fn spec(scenario: &str, seed: u64) -> EpisodeSpec {
+        Scenario::by_name(scenario).expect("built-in").sample(seed)
+    }
+
+    /// A cheating lander (tests only): flies over the marker with the world's true UGV state
+    /// and descends once within 0.2 m of it; the action it returns is in [-1, 1]^3.
+    fn chase_action(env: &LandingEnv) -> [f32; 3] {
+        let world = env.world();
+        let marker = world.marker_position_ned_m();
+        let error = marker.xy() - world.uav().position_ned_m.xy();
+        let horizontal = world.ugv().velocity_ned_m_s().xy() + error * 1.5;
+        let down_m_s = if error.norm() < 0.2 { 0.8 } else { 0.0 };
+        let scale = env.params().action_scale_m_s;
+        [
+            (horizontal.x / f64::from(scale[0])) as f32,
+            (horizontal.y / f64::from(scale[1])) as f32,
+            down_m_s / scale[2],
+        ]
+    }
+
+    /// Steps `policy` until the end; every step.
+    fn run(env: &mut LandingEnv, policy: impl Fn(&LandingEnv) -> [f32; 3]) -> Vec<Step> {
+        let mut steps = Vec::new();
+        loop {
+            let step = env.step(policy(env));
+            let done = step.done;
+            steps.push(step);
+            if done {
+                return steps;
+            }
+            assert!(steps.len() < 1000, "no end");
+        }
+    }
+
+    fn lvs_output(state: [f32; STATE_LEN], frames_since_detection: u32) -> LvsOutput {
+        LvsOutput {
+            state,
+            detection: None,
+            frames_since_detection,
+            tracked: false,
+        }
+    }
+
+    #[test]
+    fn observations_have_the_layouts_length_and_the_ugv_starts_at_take_off_altitude() {
+        for (layout, n) in [
+            (ObservationLayout::Lvs9, 9),
+            (ObservationLayout::Lvs9AltVel, 13),
+        ] {
+            let mut env = env(layout);
+            assert_eq!(env.n_obs(), n);
+            let obs = env.reset(&spec("a", 1), 1);
+            assert_eq!(obs.len(), n);
+            let world = env.world();
+            assert!(world.ugv_started() && world.episode_end().is_none());
+            let altitude_m = -world.uav().position_ned_m.z;
+            assert!((3.39..3.5).contains(&altitude_m), "{altitude_m}");
+            let t0_s = world.t_s();
+            let step = env.step([0.0, 0.0, 0.0]);
+            assert_eq!(step.obs.len(), n);
+            assert!(!step.done && step.end.is_none());
+            assert!((-2.0..=-1.0).contains(&step.reward), "{}", step.reward);
+            assert!(
+                (env.world().t_s() - t0_s - 0.1).abs() < 1e-9,
+                "one control period"
+            );
+            if layout == ObservationLayout::Lvs9AltVel {
+                let range_m = step.obs[9];
+                assert!((3.3..3.6).contains(&range_m), "{range_m}");
+                let v = env.world().uav_estimate().velocity_ned_m_s;
+                assert_eq!(step.obs[10..], [v.x as f32, v.y as f32, v.z as f32]);
+            }
+        }
+    }
+
+    #[test]
+    fn reward_is_eq_5_with_r_c_the_share_of_lit_cells_of_a_fresh_detection() {
+        let reward = RewardParams::default();
+        let mut state = [0.0; STATE_LEN];
+        assert_eq!(reward.reward(&lvs_output(state, 0), None), -2.0);
+        state[4] = 0.02;
+        state[5] = 0.3;
+        assert_eq!(reward.r_c(&lvs_output(state, 0)), 2.0 / 9.0);
+        assert_eq!(reward.reward(&lvs_output(state, 0), None), 2.0 / 9.0 - 2.0);
+        // Lost: the state keeps the last detection, the reward does not pay for it.
+        assert_eq!(reward.reward(&lvs_output(state, 3), None), -2.0);
+        assert_eq!(reward.reward(&lvs_output([1.0; STATE_LEN], 0), None), -1.0);
+        let thresholded = RewardParams {
+            rc_cell_threshold: 0.1,
+            ..RewardParams::default()
+        };
+        assert_eq!(thresholded.r_c(&lvs_output(state, 0)), 1.0 / 9.0);
+        let end = |outcome, reason| EpisodeEnd {
+            outcome,
+            reason,
+            landing_distance_m: 0.1,
+            t_s: 10.0,
+        };
+        let success = end(Outcome::Success, EndReason::LandedOnMarker);
+        let failure = end(Outcome::Failure, EndReason::Timeout);
+        assert_eq!(reward.reward(&lvs_output(state, 0), Some(&success)), 100.0);
+        assert_eq!(reward.reward(&lvs_output(state, 0), Some(&failure)), -100.0);
+    }
+
+    #[test]
+    fn actions_are_clamped_and_scaled_to_ned_velocity() {
+        let params = EnvParams::default();
+        assert_eq!(params.velocity_ned_m_s([0.5, -1.0, 1.0]), [1.0, -2.0, 1.0]);
+        assert_eq!(
+            params.velocity_ned_m_s([3.0, -7.0, -2.0]),
+            [2.0, -2.0, -1.0]
+        );
+        assert_eq!(
+            params.velocity_ned_m_s([f32::NAN, f32::INFINITY, 0.25]),
+            [0.0, 0.0, 0.25]
+        );
+    }
+
+    #[test]
+    fn descending_straight_down_lands_beside_the_ugv_and_fails() {
+        let mut env = env(ObservationLayout::Lvs9);
+        env.reset(&spec("a", 2), 2);
+        let steps = run(&mut env, |_| [0.0, 0.0, 1.0]);
+        let last = steps.last().expect("at least one step");
+        let end = last.end.expect("ended");
+        assert_eq!(
+            (end.outcome, end.reason),
+            (Outcome::Failure, EndReason::LandedOnGround)
+        );
+        assert_eq!(last.reward, -100.0);
+        assert!(steps[..steps.len() - 1]
+            .iter()
+            .all(|s| s.reward < -1.0 && !s.done));
+        // About 3.4 m at 1 m/s after the ramp-up.
+        assert!((30..50).contains(&steps.len()), "{}", steps.len());
+        // Stepping on after the end changes nothing.
+        let t_s = env.world().t_s();
+        let again = env.step([0.0, 0.0, -1.0]);
+        assert_eq!(
+            (again.done, again.reward, again.end),
+            (true, 0.0, Some(end))
+        );
+        assert_eq!(env.world().t_s(), t_s);
+    }
+
+    #[test]
+    fn a_chase_with_the_true_ugv_state_lands_on_the_marker_in_scenario_a() {
+        let mut env = env(ObservationLayout::Lvs9);
+        for seed in [3, 4] {
+            env.reset(&spec("a", seed), seed);
+            let steps = run(&mut env, chase_action);
+            let last = steps.last().expect("at least one step");
+            let end = last.end.expect("ended");
+            assert_eq!(
+                (end.outcome, end.reason),
+                (Outcome::Success, EndReason::LandedOnMarker),
+                "seed {seed}"
+            );
+            assert!(end.landing_distance_m < 0.3, "{}", end.landing_distance_m);
+            assert_eq!(last.reward, 100.0);
+            // The LVS saw the marker on the way down: r_c paid on some steps.
+            assert!(steps.iter().any(|s| s.reward > -2.0 && !s.done));
+        }
+    }
+
+    #[test]
+    fn the_same_spec_seed_and_actions_give_the_same_episode_bit_for_bit() {
+        let record = |seed: u64| {
+            let mut env = env(ObservationLayout::Lvs9AltVel);
+            let first = env.reset(&spec("b", seed), seed);
+            let steps = run(&mut env, |env| {
+                let [n, e, d] = chase_action(env);
+                [n + 0.3 * (env.world().t_s() as f32).sin(), e, d]
+            });
+            (first, steps)
+        };
+        let a = record(5);
+        assert_eq!(a, record(5));
+        assert_ne!(a, record(6));
+        // A reused env gives what a fresh one gives.
+        let mut env = env(ObservationLayout::Lvs9AltVel);
+        env.reset(&spec("a", 9), 9);
+        run(&mut env, |_| [0.0, 0.0, 1.0]);
+        assert_eq!(env.reset(&spec("b", 5), 5), a.0);
+    }
+
+    #[test]
+    fn params_out_of_range_are_refused_and_round_trip_through_toml() {
+        let bad = [
+            EnvParams {
+                control_rate_hz: 0.0,
+                ..EnvParams::default()
+            },
+            EnvParams {
+                action_scale_m_s: [2.0, 2.0, 2.0],
+                ..EnvParams::default()
+            },
+            EnvParams {
+                action_scale_m_s: [f32::NAN, 2.0, 1.0],
+                ..EnvParams::default()
+            },
+            EnvParams {
+                takeoff_altitude_m: 20.0,
+                ..EnvParams::default()
+            },
+            EnvParams {
+                max_episode_s: -1.0,
+                ..EnvParams::default()
+            },
+            EnvParams {
+                camera: CameraParams {
+                    width_px: 0,
+                    ..CameraParams::default()
+                },
+                ..EnvParams::default()
+            },
+        ];
+        for params in bad {
+            assert!(LandingEnv::new(params.clone()).is_err(), "{params:?}");
+        }
+        let params = EnvParams {
+            layout: ObservationLayout::Lvs9AltVel,
+            ..EnvParams::default()
+        };
+        let text = toml::to_string(&params).expect("serialises");
+        assert!(text.contains("layout = \"lvs9_alt_vel\""), "{text}");
+        assert_eq!(toml::from_str::<EnvParams>(&text).expect("parses"), params);
+        let unknown = toml::from_str::<EnvParams>("layout = \"lvs10\"");
+        assert!(unknown.is_err());
+    }
+}
