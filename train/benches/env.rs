@@ -1,0 +1,160 @@
+//! Environment throughput on one core, camera and LVS included: `LandingEnv` flies seeded
+//! episodes of the `frontier` task type (random UGV speed, acceleration, turn and wind) with
+//! the PID baseline as the controller, until `ENV_BENCH_STEPS` steps (default 2,000) are done.
+//! Prints the steps per second (resets included, as training pays them) and where the time
+//! goes: the same episodes' scenes are rendered again and their frames run through a fresh
+//! LVS, timed apart (render, LVS tracking frames, LVS acquisition frames); physics, take-off
+//! and the rest are the remainder. Goal: >= 2,000 steps per second.
+//!
+//! `cargo bench -p train --bench env`
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use image::GrayImage;
+use lvs::state::StateParams;
+use lvs::{DetectorParams, LandingVisionSystem, MarkerTemplate};
+use sitl::camera::{Camera, Scene};
+use sitl::world::Scenario;
+use train::baseline::PidParams;
+use train::env::{EnvParams, LandingEnv};
+use train::evaluate::{PidPilot, Pilot};
+
+/// One episode as flown: the scene and the frame of every observation.
+struct Episode {
+    scenes: Vec<Scene>,
+    frames: Vec<GrayImage>,
+}
+
+fn main() {
+    let target_steps: usize = std::env::var("ENV_BENCH_STEPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2_000);
+    let params = EnvParams::default();
+    let mut env = LandingEnv::new(params.clone()).expect("default env");
+    let mut pilot = PidPilot::new(PidParams::default(), &params);
+    let scenario = Scenario::frontier();
+
+    // 1. The env as training runs it.
+    let mut steps = 0;
+    let mut episodes = Vec::new();
+    let mut ends = [0usize; 2];
+    let mut wall_s = 0.0;
+    let mut seed = 0;
+    while steps < target_steps {
+        let spec = scenario.sample(seed);
+        let start = Instant::now();
+        pilot.reset();
+        let mut obs = env.reset(&spec, seed);
+        wall_s += start.elapsed().as_secs_f64();
+        let mut episode = Episode {
+            scenes: vec![Scene::of(env.world())],
+            frames: vec![env.frame().clone()],
+        };
+        loop {
+            let start = Instant::now();
+            let action = pilot.act(&env, &obs).expect("the PID never fails");
+            let step = env.step(black_box(action));
+            wall_s += start.elapsed().as_secs_f64();
+            steps += 1;
+            episode.scenes.push(Scene::of(env.world()));
+            episode.frames.push(env.frame().clone());
+            obs = step.obs;
+            if let Some(end) = step.end {
+                ends[usize::from(end.outcome == sitl::world::Outcome::Success)] += 1;
+                break;
+            }
+        }
+        episodes.push(episode);
+        seed += 1;
+    }
+    let frames: usize = episodes.iter().map(|e| e.frames.len()).sum();
+
+    // 2. Render alone, on the same scenes.
+    let marker = lvs::marker::generate(600);
+    let mut camera = Camera::new(
+        params.camera,
+        marker.clone(),
+        lvs::marker::MARKER_SIDE_M,
+        params.camera_seed,
+    )
+    .expect("camera");
+    let mut out = GrayImage::new(params.camera.width_px, params.camera.height_px);
+    let start = Instant::now();
+    for scene in episodes.iter().flat_map(|e| &e.scenes) {
+        camera.render_scene(black_box(scene), &mut out);
+        black_box(&out);
+    }
+    let render_s = start.elapsed().as_secs_f64();
+
+    // 3. The LVS alone, on the same frames, episode by episode.
+    let template =
+        MarkerTemplate::from_image(&marker, lvs::marker::MARKER_SIDE_M).expect("template");
+    let mut lvs =
+        LandingVisionSystem::new(template, DetectorParams::default(), StateParams::default());
+    let (mut tracked_s, mut acquire_s, mut tracked_n, mut found_n) = (0.0, 0.0, 0usize, 0usize);
+    let mut acquire_us = Vec::new();
+    for episode in &episodes {
+        lvs.reset();
+        for frame in &episode.frames {
+            let start = Instant::now();
+            let output = lvs.process(black_box(frame));
+            let s = start.elapsed().as_secs_f64();
+            found_n += usize::from(output.detection.is_some());
+            if output.tracked {
+                tracked_s += s;
+                tracked_n += 1;
+            } else {
+                acquire_s += s;
+                acquire_us.push(s * 1e6);
+            }
+        }
+    }
+    acquire_us.sort_by(f64::total_cmp);
+    let lvs_s = tracked_s + acquire_s;
+    let acquisitions = frames - tracked_n;
+    let pct = |s: f64| 100.0 * s / wall_s;
+    let per_frame_us = |s: f64, n: usize| if n == 0 { 0.0 } else { s * 1e6 / n as f64 };
+    println!(
+        "env: {steps} steps in {} episodes ({} successes, {} failures), PID pilot, frontier \
+         tasks, {}x{} camera, {} Hz",
+        episodes.len(),
+        ends[1],
+        ends[0],
+        params.camera.width_px,
+        params.camera.height_px,
+        params.control_rate_hz
+    );
+    println!(
+        "  {:.0} steps/s on one core ({:.1} us per step, resets included; goal 2,000)",
+        steps as f64 / wall_s,
+        wall_s * 1e6 / steps as f64
+    );
+    println!(
+        "  render:           {:5.1} % ({:.0} us per frame, {frames} frames)",
+        pct(render_s),
+        per_frame_us(render_s, frames)
+    );
+    println!(
+        "  LVS tracking:     {:5.1} % ({:.0} us per frame, {tracked_n} frames)",
+        pct(tracked_s),
+        per_frame_us(tracked_s, tracked_n)
+    );
+    println!(
+        "  LVS acquisition:  {:5.1} % ({:.0} us per frame, median {:.0} us, {acquisitions} \
+         frames, {:.0} % of all)",
+        pct(acquire_s),
+        per_frame_us(acquire_s, acquisitions),
+        acquire_us.get(acquire_us.len() / 2).copied().unwrap_or(0.0),
+        100.0 * acquisitions as f64 / frames as f64
+    );
+    println!(
+        "  physics, take-off, observation, pilot: {:5.1} %",
+        pct(wall_s - render_s - lvs_s)
+    );
+    println!(
+        "  marker found in {:.0} % of the frames",
+        100.0 * found_n as f64 / frames as f64
+    );
+}
