@@ -4,8 +4,10 @@
 //! - [`env`]: the RL environment over the `sitl` world, its camera and the `lvs` pipeline.
 //! - [`baseline`]: the classical PID controller on the marker's image position.
 //! - [`evaluate`]: seeded trials and the paper's Tables 3 and 4; [`plots`]: its figures.
+//! - [`onnx`]: the actor's ONNX export.
 
 pub mod baseline;
 pub mod env;
 pub mod evaluate;
+pub mod onnx;
 pub mod plots;
