@@ -64,7 +64,10 @@ fn run(args: Args) -> anyhow::Result<()> {
 /// How this file was made, without the machine-specific path of the binary.
 fn command_line() -> String {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    format!("cargo run -p train --example export_random -- {}", args.join(" "))
+    format!(
+        "cargo run -p train --example export_random -- {}",
+        args.join(" ")
+    )
 }
 
 fn main() -> ExitCode {

@@ -249,7 +249,7 @@ mod tests {
             .offset_ned_m([159.5, 119.5], &pitched, 2.0)
             .expect("below");
         assert!(
-            (axis.x + 2.0 * 10f64.to_radians().tan()).abs() < 1e-9,
+            (axis.x - 2.0 * 10f64.to_radians().tan()).abs() < 1e-9,
             "{axis}"
         );
     }

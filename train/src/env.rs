@@ -13,6 +13,9 @@
 //!
 //! Same spec, seed and actions give the same observations and rewards, bit for bit.
 
+use std::collections::BTreeMap;
+
+use companion::policy::Contract;
 use image::GrayImage;
 use lvs::layout::ObservationLayout;
 use lvs::state::{StateParams, STATE_LEN};
@@ -177,6 +180,11 @@ pub enum EnvError {
     TakeoffAltitude(f64),
     #[error("episode time limit {0} s is not a positive number")]
     MaxEpisode(f64),
+    #[error(
+        "the policy assumes a {0} m marker; the simulated UGV carries the shipped {shipped} m one",
+        shipped = lvs::marker::MARKER_SIDE_M
+    )]
+    MarkerSide(f64),
     #[error("marker template: {0}")]
     Marker(#[from] lvs::LvsError),
 }
@@ -239,23 +247,42 @@ impl EnvParams {
         }
     }
 
-    /// The velocity setpoint an action becomes, local NED m/s.
-    pub fn velocity_ned_m_s(&self, action: [f32; 3]) -> [f32; 3] {
-        // The policy contract's scaling, shared with the companion: see `companion::policy`.
-        velocity_command(&self.action_scale_m_s, action)
+    /// The policy contract of a policy trained in this env, with `provenance` (algo, seed, ...).
+    pub fn contract(&self, provenance: BTreeMap<String, String>) -> Contract {
+        Contract {
+            layout: self.layout,
+            action_scale_m_s: self.action_scale_m_s,
+            control_rate_hz: self.control_rate_hz,
+            camera_width_px: self.camera.width_px,
+            camera_height_px: self.camera.height_px,
+            camera_fov_deg: self.camera.fov_deg,
+            marker_side_m: lvs::marker::MARKER_SIDE_M,
+            provenance,
+        }
     }
-}
 
-/// Each component clamped to [-1, 1] (a non-finite one counts as 0) times its scale.
-fn velocity_command(scale_m_s: &[f32; 3], action: [f32; 3]) -> [f32; 3] {
-    std::array::from_fn(|i| {
-        let a = if action[i].is_finite() {
-            action[i]
-        } else {
-            0.0
+    /// The env a policy of `contract` flies in: its layout, action scale, control rate and
+    /// camera, everything else default. Refuses a contract this env cannot meet (another marker
+    /// size, a rate, scale or camera out of range).
+    pub fn from_contract(contract: &Contract) -> Result<EnvParams, EnvError> {
+        if contract.marker_side_m != lvs::marker::MARKER_SIDE_M {
+            return Err(EnvError::MarkerSide(contract.marker_side_m));
+        }
+        let params = EnvParams {
+            control_rate_hz: contract.control_rate_hz,
+            camera: CameraParams {
+                width_px: contract.camera_width_px,
+                height_px: contract.camera_height_px,
+                fov_deg: contract.camera_fov_deg,
+                ..CameraParams::default()
+            },
+            layout: contract.layout,
+            action_scale_m_s: contract.action_scale_m_s,
+            ..EnvParams::default()
         };
-        a.clamp(-1.0, 1.0) * scale_m_s[i]
-    })
+        params.validate()?;
+        Ok(params)
+    }
 }
 
 /// The result of one control step.
@@ -274,6 +301,8 @@ pub struct Step {
 /// The environment; see the [module docs](self).
 pub struct LandingEnv {
     params: EnvParams,
+    /// The contract of a policy trained here (no provenance): the action scaling.
+    contract: Contract,
     world_params: WorldParams,
     px4: Params,
     camera: Camera,
@@ -320,6 +349,7 @@ impl LandingEnv {
             },
             obs: Vec::with_capacity(params.layout.n_values()),
             end: None,
+            contract: params.contract(BTreeMap::new()),
             params,
         };
         env.reset(&spec, 0);
@@ -384,7 +414,7 @@ impl LandingEnv {
     }
 
     /// One control period with action in [-1,1]^3 (tanh output), velocity setpoint through
-    /// the contract's scaling, the world stepped at its own physics rate. After the end, a step
+    /// `Contract::velocity_ned_m_s` (clamped, scaled; the companion's own conversion), the world stepped at its own physics rate. After the end, a step
     /// changes nothing and returns the end again with reward 0.
     pub fn step(&mut self, action: [f32; 3]) -> Step {
         if self.end.is_some() {
@@ -395,7 +425,7 @@ impl LandingEnv {
                 end: self.end,
             };
         }
-        let v = self.params.velocity_ned_m_s(action);
+        let v = self.contract.velocity_ned_m_s(action);
         let setpoint = TrajectorySetpoint::velocity(
             Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])),
             f64::NAN,
@@ -548,17 +578,38 @@ mod tests {
     }
 
     #[test]
-    fn actions_are_clamped_and_scaled_to_ned_velocity() {
-        let params = EnvParams::default();
-        assert_eq!(params.velocity_ned_m_s([0.5, -1.0, 1.0]), [1.0, -2.0, 1.0]);
+    fn the_contract_round_trips_and_one_the_env_cannot_meet_is_refused() {
+        let params = EnvParams {
+            layout: ObservationLayout::Lvs9AltVel,
+            ..EnvParams::default()
+        };
+        let contract = params.contract(BTreeMap::from([("algo".into(), "td3".into())]));
         assert_eq!(
-            params.velocity_ned_m_s([3.0, -7.0, -2.0]),
-            [2.0, -2.0, -1.0]
+            contract.velocity_ned_m_s([0.5, -3.0, 1.0]),
+            [1.0, -2.0, 1.0]
         );
         assert_eq!(
-            params.velocity_ned_m_s([f32::NAN, f32::INFINITY, 0.25]),
-            [0.0, 0.0, 0.25]
+            EnvParams::from_contract(&contract).expect("meets it"),
+            params
         );
+        let other_marker = Contract {
+            marker_side_m: 0.3,
+            ..contract.clone()
+        };
+        assert!(matches!(
+            EnvParams::from_contract(&other_marker),
+            Err(EnvError::MarkerSide(_))
+        ));
+        let too_fast = Contract {
+            action_scale_m_s: [20.0, 2.0, 1.0],
+            ..contract.clone()
+        };
+        assert!(EnvParams::from_contract(&too_fast).is_err());
+        let no_camera = Contract {
+            camera_width_px: 0,
+            ..contract
+        };
+        assert!(EnvParams::from_contract(&no_camera).is_err());
     }
 
     #[test]

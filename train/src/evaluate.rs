@@ -67,6 +67,16 @@ impl Pilot for PidPilot {
     }
 }
 
+/// An exported policy as a pilot, run by the companion's runtime (tract): the deployed artifact.
+pub struct PolicyPilot(pub companion::policy::Policy);
+
+impl Pilot for PolicyPilot {
+    fn reset(&mut self) {}
+    fn act(&mut self, _env: &LandingEnv, obs: &[f32]) -> Result<[f32; 3], String> {
+        self.0.act(obs).map_err(|e| e.to_string())
+    }
+}
+
 /// One control step of a trial, as measured (truth, not estimates).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Sample {

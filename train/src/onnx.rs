@@ -399,7 +399,10 @@ mod tests {
         let x = Tensor::from_vec(obs.to_vec(), (1, 5), &dev).unwrap();
         let candle_out = linear.forward(&x).unwrap().flatten_all().unwrap();
         let candle_out = candle_out.to_vec1::<f32>().unwrap();
-        let ours = Mlp { layers: vec![dense] }.forward(&obs);
+        let ours = Mlp {
+            layers: vec![dense],
+        }
+        .forward(&obs);
         for (a, b) in candle_out.iter().zip(&ours) {
             assert!((a - b).abs() <= 1e-5, "{candle_out:?} vs {ours:?}");
         }
@@ -414,13 +417,20 @@ mod tests {
         assert_eq!(good.check().unwrap(), (9, 3));
         let mut short = good.clone();
         short.layers[1].bias.pop();
-        assert!(matches!(short.check(), Err(ExportError::Layer { layer: 1, .. })));
+        assert!(matches!(
+            short.check(),
+            Err(ExportError::Layer { layer: 1, .. })
+        ));
         let mut unchained = good.clone();
-        unchained.layers[1] = Mlp::seeded(&[7, 3], Activation::Relu, Activation::Tanh, 1).layers[0].clone();
+        unchained.layers[1] =
+            Mlp::seeded(&[7, 3], Activation::Relu, Activation::Tanh, 1).layers[0].clone();
         assert!(matches!(unchained.check(), Err(ExportError::Shape(_))));
         let mut nan = good.clone();
         nan.layers[0].weight[3] = f32::NAN;
-        assert!(matches!(nan.check(), Err(ExportError::Layer { layer: 0, .. })));
+        assert!(matches!(
+            nan.check(),
+            Err(ExportError::Layer { layer: 0, .. })
+        ));
         assert!(Mlp { layers: vec![] }.check().is_err());
     }
 

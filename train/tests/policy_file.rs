@@ -12,8 +12,8 @@ use lvs::layout::ObservationLayout;
 use prost::Message;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use train::onnx::{export, to_onnx_bytes, Activation, Dense, Mlp};
 use tract_onnx::pb;
+use train::onnx::{export, to_onnx_bytes, Activation, Dense, Mlp};
 
 fn contract(layout: ObservationLayout) -> Contract {
     Contract {
@@ -27,7 +27,10 @@ fn contract(layout: ObservationLayout) -> Contract {
         provenance: BTreeMap::from([
             ("algo".into(), "random".into()),
             ("seed".into(), "11".into()),
-            ("command".into(), "cargo test -p train --test policy_file".into()),
+            (
+                "command".into(),
+                "cargo test -p train --test policy_file".into(),
+            ),
         ]),
     }
 }
@@ -68,7 +71,10 @@ fn candle_forward(mlp: &Mlp, obs: &[f32]) -> Vec<f32> {
         let w = Tensor::from_vec(layer.weight.clone(), (layer.n_out, layer.n_in), &dev).unwrap();
         let b = Tensor::from_vec(layer.bias.clone(), layer.n_out, &dev).unwrap();
         let linear = candle_nn::Linear::new(w, Some(b));
-        assert_eq!(&Dense::from_candle(&linear, layer.activation).unwrap(), layer);
+        assert_eq!(
+            &Dense::from_candle(&linear, layer.activation).unwrap(),
+            layer
+        );
         x = linear.forward(&x).unwrap();
         x = match layer.activation {
             Activation::Relu => x.relu().unwrap(),
@@ -82,7 +88,10 @@ fn candle_forward(mlp: &Mlp, obs: &[f32]) -> Vec<f32> {
 
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 #[test]
@@ -110,8 +119,14 @@ fn tract_matches_the_reference_and_candle_on_50_seeded_inputs() {
             worst_candle = worst_candle.max(max_abs_diff(&action, &candle_forward(&mlp, &obs)));
             saturated += action.iter().filter(|a| a.abs() > 0.999).count();
         }
-        assert!(worst_ref <= 1e-5, "{path:?}: tract vs reference {worst_ref}");
-        assert!(worst_candle <= 1e-5, "{path:?}: tract vs candle {worst_candle}");
+        assert!(
+            worst_ref <= 1e-5,
+            "{path:?}: tract vs reference {worst_ref}"
+        );
+        assert!(
+            worst_candle <= 1e-5,
+            "{path:?}: tract vs candle {worst_candle}"
+        );
         assert!(saturated < 50, "the inputs should not saturate every tanh");
     }
 }
@@ -155,7 +170,12 @@ fn the_exporter_refuses_a_network_that_breaks_the_contract() {
 }
 
 /// An exported file, decoded, changed by `edit`, encoded again.
-fn edited(dir: &TempDir, name: &str, layout: ObservationLayout, edit: impl Fn(&mut pb::ModelProto)) -> PathBuf {
+fn edited(
+    dir: &TempDir,
+    name: &str,
+    layout: ObservationLayout,
+    edit: impl Fn(&mut pb::ModelProto),
+) -> PathBuf {
     let bytes = to_onnx_bytes(&actor(layout.n_values(), 16, 9), &contract(layout)).unwrap();
     let mut model = pb::ModelProto::decode(bytes.as_slice()).unwrap();
     edit(&mut model);
@@ -165,7 +185,11 @@ fn edited(dir: &TempDir, name: &str, layout: ObservationLayout, edit: impl Fn(&m
 }
 
 fn set_meta(model: &mut pb::ModelProto, key: &str, value: &str) {
-    let entry = model.metadata_props.iter_mut().find(|e| e.key == key).unwrap();
+    let entry = model
+        .metadata_props
+        .iter_mut()
+        .find(|e| e.key == key)
+        .unwrap();
     entry.value = value.into();
 }
 
@@ -180,18 +204,25 @@ fn broken_files_are_refused_with_the_right_error() {
         Err(e @ PolicyError::Shape { .. }) => {
             let msg = e.to_string();
             assert!(msg.contains("input `obs`"), "{msg}");
-            assert!(msg.contains("expected [batch, 9] float, found [?, 13] float"), "{msg}");
+            assert!(
+                msg.contains("expected [batch, 9] float, found [?, 13] float"),
+                "{msg}"
+            );
             assert!(msg.contains("wide.onnx"), "{msg}");
         }
         other => panic!("{other:?}"),
     }
     let no_rate = edited(&dir, "no_rate.onnx", ObservationLayout::Lvs9, |m| {
-        m.metadata_props.retain(|e| e.key != "landing.control_rate_hz")
+        m.metadata_props
+            .retain(|e| e.key != "landing.control_rate_hz")
     });
     match Policy::load(&no_rate) {
         Err(e @ PolicyError::Metadata { .. }) => {
             let msg = e.to_string();
-            assert!(msg.ends_with("metadata landing.control_rate_hz: missing"), "{msg}");
+            assert!(
+                msg.ends_with("metadata landing.control_rate_hz: missing"),
+                "{msg}"
+            );
             assert!(msg.contains("no_rate.onnx"), "{msg}");
         }
         other => panic!("{other:?}"),
@@ -200,11 +231,18 @@ fn broken_files_are_refused_with_the_right_error() {
         let g = m.graph.as_mut().unwrap();
         g.output[0].name = "velocity".into();
     });
-    assert!(matches!(Policy::load(&renamed), Err(PolicyError::Shape { .. })));
+    assert!(matches!(
+        Policy::load(&renamed),
+        Err(PolicyError::Shape { .. })
+    ));
     let four = edited(&dir, "four.onnx", ObservationLayout::Lvs9, |m| {
         // The last Gemm's weight and bias grown to 4 outputs, the declared output left at 3.
         let g = m.graph.as_mut().unwrap();
-        for t in g.initializer.iter_mut().filter(|t| t.name.starts_with("layer2.")) {
+        for t in g
+            .initializer
+            .iter_mut()
+            .filter(|t| t.name.starts_with("layer2."))
+        {
             let per_row = t.raw_data.len() / t.dims[0] as usize;
             t.dims[0] = 4;
             t.raw_data.extend(vec![0u8; per_row]);
@@ -235,7 +273,11 @@ fn act_refuses_a_wrong_observation_and_a_non_finite_action() {
     let policy = Policy::load(&path).unwrap();
     match policy.act(&[0.5; 13]) {
         Err(e @ PolicyError::ObsLength { .. }) => {
-            assert!(e.to_string().contains("has 13 values, the layout lvs9 needs 9"), "{e}")
+            assert!(
+                e.to_string()
+                    .contains("has 13 values, the layout lvs9 needs 9"),
+                "{e}"
+            )
         }
         other => panic!("{other:?}"),
     }
@@ -243,14 +285,21 @@ fn act_refuses_a_wrong_observation_and_a_non_finite_action() {
     obs[4] = f32::NAN;
     match policy.act(&obs) {
         Err(e @ PolicyError::NonFiniteObs { index: 4, .. }) => {
-            assert!(e.to_string().contains("value 4 (lvs_4) is not finite"), "{e}")
+            assert!(
+                e.to_string().contains("value 4 (lvs_4) is not finite"),
+                "{e}"
+            )
         }
         other => panic!("{other:?}"),
     }
     // A file whose last bias is NaN: every action is NaN.
     let nan = edited(&dir, "nan.onnx", ObservationLayout::Lvs9, |m| {
         let g = m.graph.as_mut().unwrap();
-        let bias = g.initializer.iter_mut().find(|t| t.name == "layer2.bias").unwrap();
+        let bias = g
+            .initializer
+            .iter_mut()
+            .find(|t| t.name == "layer2.bias")
+            .unwrap();
         bias.raw_data[..4].copy_from_slice(&f32::NAN.to_le_bytes());
     });
     let nan = Policy::load(&nan).unwrap();
@@ -259,5 +308,8 @@ fn act_refuses_a_wrong_observation_and_a_non_finite_action() {
         other => panic!("{other:?}"),
     }
     // Same input, same action, bit for bit.
-    assert_eq!(policy.act(&[0.25; 9]).unwrap(), policy.act(&[0.25; 9]).unwrap());
+    assert_eq!(
+        policy.act(&[0.25; 9]).unwrap(),
+        policy.act(&[0.25; 9]).unwrap()
+    );
 }

@@ -9,11 +9,12 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context};
 use clap::{Parser, ValueEnum};
+use companion::policy::Policy;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use sitl::world::Scenario;
 use train::baseline::PidParams;
 use train::env::EnvParams;
-use train::evaluate::{run_trials, write_trials_csv, PidPilot, Summary, Trial};
+use train::evaluate::{run_trials, write_trials_csv, PidPilot, PolicyPilot, Summary, Trial};
 use train::plots;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -127,7 +128,29 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             )?;
             ("PID baseline".to_string(), trials)
         }
-        (Some(_), None) | (None, None) => bail!("give --policy FILE.onnx or --controller pid"),
+        (Some(path), None) => {
+            // Loaded once here to check it and read its contract; each thread loads its own.
+            // PolicyError's one line already names the file and the cause.
+            let policy = Policy::load(path).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let env = EnvParams::from_contract(policy.contract())
+                .with_context(|| format!("{}: contract", path.display()))?;
+            let make = || {
+                Policy::load(path)
+                    .map(PolicyPilot)
+                    .map_err(|e| e.to_string())
+            };
+            let trials = run_trials(
+                &env,
+                &scenario,
+                cli.trials,
+                cli.seed,
+                cli.threads,
+                &make,
+                &tick,
+            )?;
+            (format!("policy {}", path.display()), trials)
+        }
+        (None, None) => bail!("give --policy FILE.onnx or --controller pid"),
     };
     bar.finish_and_clear();
     let summary = Summary::of(&cli.scenario, &trials);
