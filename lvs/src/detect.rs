@@ -15,6 +15,9 @@ use crate::matching::{Match, MatchParams, Matcher};
 use crate::orb::{Descriptor, Keypoint, Orb, OrbParams};
 use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
 
+pub use candidates::{Candidate, CandidateParams};
+
+mod candidates;
 mod resample;
 #[doc(hidden)]
 pub mod testframes;
@@ -504,6 +507,19 @@ pub struct DetectorParams {
     pub retry_upscaled_max_pixels: u64,
     /// How [`MarkerDetector::track`] searches near a previous detection.
     pub tracking: TrackParams,
+    /// How acquisition ([`MarkerDetector::detect`]) finds the regions it searches first.
+    pub candidates: CandidateParams,
+    /// Each candidate region is searched as tracking searches near a previous detection (see
+    /// [`TrackParams`]), the candidate's window standing for the marker: its box expanded by
+    /// this. Default 1.6.
+    pub candidate_expansion: f64,
+    /// The template sides matched in a candidate region, as factors of the window side (as
+    /// [`TrackParams::template_window`]). Default [0.6, 1.6]: the window side is the marker's
+    /// size only to within the window step and the perspective.
+    pub candidate_window: [f64; 2],
+    /// Whether acquisition searches the whole frame when no candidate region holds the marker.
+    /// Default false: see [`MarkerDetector::detect`].
+    pub full_frame_search: bool,
 }
 
 /// Tracking settings: [`MarkerDetector::track`] searches only a region of interest (ROI) around
@@ -528,10 +544,13 @@ pub struct TrackParams {
     /// A marker wider than this (the previous quadrilateral's mean side) is searched downscaled
     /// (area average) to this width, pixels. Default 100.
     pub working_side_px: f64,
-    /// A marker narrower than this is searched upscaled 2x (bilinear; never more), pixels.
-    /// Default 50: markers of 25 to 50 px are searched at 50 to 100 px, wider ones as they are
-    /// up to `working_side_px`.
+    /// A marker narrower than this is searched upscaled 2x (bilinear), and again 2x while it
+    /// is still narrower, up to `max_upscale` in all, pixels. Default 50: markers of 25 to 50 px
+    /// are searched at 50 to 100 px, of 12.5 to 25 px at 50 to 100 px (4x), wider ones as they
+    /// are up to `working_side_px`.
     pub upscale_below_px: f64,
+    /// The largest upscale, a power of two (1: never upscale). Default 4.
+    pub max_upscale: u32,
     /// The template sides matched, as factors of the marker's expected side in the ROI: from
     /// `[0]` x that side at ORB's coarsest level (side / scale_factor^(n_levels - 1)) up to
     /// `[1]` x that side. Default [0.8, 1.25]: the template sides step by 1.2, the marker may
@@ -550,6 +569,7 @@ impl Default for TrackParams {
             min_margin_px: 8.0,
             working_side_px: 100.0,
             upscale_below_px: 50.0,
+            max_upscale: 4,
             template_window: [0.8, 1.25],
             orb: OrbParams {
                 n_features: 150,
@@ -580,6 +600,10 @@ impl Default for DetectorParams {
             max_frame_pixels: 4096 * 4096,
             retry_upscaled_max_pixels: 320 * 240,
             tracking: TrackParams::default(),
+            candidates: CandidateParams::default(),
+            candidate_expansion: 1.6,
+            candidate_window: [0.6, 1.6],
+            full_frame_search: false,
         }
     }
 }
@@ -645,6 +669,9 @@ pub struct MarkerDetector {
     /// Scratch row of the 2x upscale.
     upscale_rows: Vec<u16>,
     area: resample::AreaScratch,
+    finder: candidates::CandidateFinder,
+    /// The current frame's candidate regions, best first.
+    candidates: Vec<Candidate>,
 }
 
 impl MarkerDetector {
@@ -667,6 +694,8 @@ impl MarkerDetector {
             crop: Vec::new(),
             upscale_rows: Vec::new(),
             area: resample::AreaScratch::default(),
+            finder: candidates::CandidateFinder::default(),
+            candidates: Vec::new(),
         }
     }
 
@@ -687,12 +716,29 @@ impl MarkerDetector {
 
     /// Finds the marker in `frame` (acquisition: no prior knowledge), or `None` if it is not
     /// there, not found with enough support, or the frame is empty or larger than
-    /// `max_frame_pixels`. Small frames without a find are searched again upscaled (see
+    /// `max_frame_pixels`. First the candidate regions ([`MarkerDetector::candidates`]), best
+    /// first, each searched as tracking searches near a previous detection (resampled so that
+    /// the marker is 50 to 100 px wide, see [`TrackParams`]): the first region that holds the
+    /// marker gives the detection. Then, with `full_frame_search`, the whole frame (the frame
+    /// ORB against every template descriptor), and small frames again upscaled (see
     /// `retry_upscaled_max_pixels`). Deterministic; never panics.
     pub fn detect(&mut self, frame: &GrayImage) -> Option<Detection> {
         let (w, h) = frame.dimensions();
         if !self.accepts(w, h) {
             return None;
+        }
+        self.find_candidates(frame);
+        let candidates = std::mem::take(&mut self.candidates);
+        let (expansion, window) = (self.params.candidate_expansion, self.params.candidate_window);
+        let found = candidates.iter().find_map(|c| {
+            let r = c.side_px / 2.0;
+            let [x, y] = c.center_px;
+            let square = [[x - r, y - r], [x + r, y - r], [x + r, y + r], [x - r, y + r]];
+            self.search_near(frame, square, expansion, window)
+        });
+        self.candidates = candidates;
+        if found.is_some() || !self.params.full_frame_search {
+            return found;
         }
         if let Some(found) = self.acquire_at(frame, RoiMap::IDENTITY, w, h) {
             return Some(found);
@@ -718,6 +764,29 @@ impl MarkerDetector {
         found
     }
 
+    /// The regions of `frame` that acquisition searches first, best first (see
+    /// [`CandidateParams`]); empty for a frame the detector refuses.
+    pub fn candidates(&mut self, frame: &GrayImage) -> &[Candidate] {
+        let (w, h) = frame.dimensions();
+        if self.accepts(w, h) {
+            self.find_candidates(frame);
+        } else {
+            self.candidates.clear();
+        }
+        &self.candidates
+    }
+
+    fn find_candidates(&mut self, frame: &GrayImage) {
+        let (w, h) = frame.dimensions();
+        self.finder.find(
+            frame.as_raw(),
+            w as usize,
+            h as usize,
+            &self.params.candidates,
+            &mut self.candidates,
+        );
+    }
+
     /// Finds the marker in `frame` near where it was in `previous` (a detection in the previous
     /// frame of the same size), or `None`. Searches only the region of interest described by
     /// [`TrackParams`]: the previous quadrilateral's bounding box expanded by `roi_expansion`
@@ -731,14 +800,31 @@ impl MarkerDetector {
     /// same frame (as [`crate::LandingVisionSystem::process`] does). Deterministic; never
     /// panics, whatever `previous` holds.
     pub fn track(&mut self, frame: &GrayImage, previous: &Detection) -> Option<Detection> {
+        let corners = previous
+            .corners_px
+            .map(|c| [f64::from(c[0]), f64::from(c[1])]);
+        let tp = &self.params.tracking;
+        let (expansion, window) = (tp.roi_expansion, tp.template_window);
+        self.search_near(frame, corners, expansion, window)
+    }
+
+    /// Searches the region around `corners` (where the marker is expected, frame pixels): the
+    /// quadrilateral's bounding box expanded by `expansion` (or by `min_margin_px` plus ORB's
+    /// border if that is more), clipped to the frame and resampled as [`TrackParams`]
+    /// describes, with the tracking ORB, against the straight template views of the sides in
+    /// `window` x the expected side, then every view of them.
+    fn search_near(
+        &mut self,
+        frame: &GrayImage,
+        corners: [Point; 4],
+        expansion: f64,
+        window: [f64; 2],
+    ) -> Option<Detection> {
         let (w, h) = frame.dimensions();
         if !self.accepts(w, h) {
             return None;
         }
         let tp = &self.params.tracking;
-        let corners = previous
-            .corners_px
-            .map(|c| [f64::from(c[0]), f64::from(c[1])]);
         if !corners.iter().flatten().all(|v| v.is_finite()) {
             return None;
         }
@@ -752,9 +838,16 @@ impl MarkerDetector {
         if side_px.is_nan() || side_px < self.params.min_side_px {
             return None;
         }
-        // Searched pixels per frame pixel.
-        let scale = if side_px < tp.upscale_below_px {
-            2.0
+        // Searched pixels per frame pixel: doubled (at most `max_upscale` times in all) while the
+        // marker is narrower than `upscale_below_px`, or down to `working_side_px`.
+        let mut doublings = 0u32;
+        while side_px * f64::from(1u32 << doublings) < tp.upscale_below_px
+            && (1u32 << (doublings + 1)) <= tp.max_upscale.max(1)
+        {
+            doublings += 1;
+        }
+        let scale = if doublings > 0 {
+            f64::from(1u32 << doublings)
         } else if side_px > tp.working_side_px {
             tp.working_side_px / side_px
         } else {
@@ -782,7 +875,7 @@ impl MarkerDetector {
         let margin = tp.min_margin_px.max(0.0) + border_px;
         let span = |lo: f64, hi: f64, n: u32| {
             let (c, half) = ((lo + hi) / 2.0, (hi - lo) / 2.0);
-            let half = (half * tp.roi_expansion).max(half + margin);
+            let half = (half * expansion).max(half + margin);
             // Pixel i covers [i - 0.5, i + 0.5).
             let first = (c - half + 0.5).floor().clamp(0.0, f64::from(n)) as usize;
             let end = (c + half + 0.5).ceil().clamp(0.0, f64::from(n)) as usize;
@@ -799,8 +892,8 @@ impl MarkerDetector {
             width,
             height,
         };
-        let (out_w, out_h) = if scale == 2.0 {
-            (2 * width, 2 * height)
+        let (out_w, out_h) = if doublings > 0 {
+            (width << doublings, height << doublings)
         } else if scale == 1.0 {
             (width, height)
         } else {
@@ -808,15 +901,22 @@ impl MarkerDetector {
             (n(width), n(height))
         };
         let src = frame.as_raw();
-        if scale == 2.0 {
+        if doublings > 0 {
             resample::crop(src, w as usize, region, &mut self.crop);
-            resample::upscale_2x(
-                &self.crop,
-                width,
-                height,
-                &mut self.resampled,
-                &mut self.upscale_rows,
-            );
+            let (mut cw, mut ch) = (width, height);
+            for i in 0..doublings {
+                if i > 0 {
+                    std::mem::swap(&mut self.crop, &mut self.resampled);
+                }
+                resample::upscale_2x(
+                    &self.crop,
+                    cw,
+                    ch,
+                    &mut self.resampled,
+                    &mut self.upscale_rows,
+                );
+                (cw, ch) = (2 * cw, 2 * ch);
+            }
         } else if scale == 1.0 {
             resample::crop(src, w as usize, region, &mut self.resampled);
         } else {
@@ -841,8 +941,8 @@ impl MarkerDetector {
         let expected_px = side_px * 2.0 / (map.rx + map.ry);
         let coarsest = f64::from(orb.scale_factor).powi(orb.n_levels as i32 - 1);
         let (lo_px, hi_px) = (
-            expected_px / coarsest * tp.template_window[0],
-            expected_px * tp.template_window[1],
+            expected_px / coarsest * window[0],
+            expected_px * window[1],
         );
         let sizes = self.template.straight.sizes_between(lo_px, hi_px);
         let roi = GrayImage::from_raw(
