@@ -109,16 +109,16 @@ def test_frames_arrive_at_the_camera_rate_in_simulated_time(start_sitl):
     assert len(set(pixels)) > 30
 
 
-def test_default_frames_are_320x240_and_big_fragments_work(start_sitl):
+def test_default_frames_are_640x480_and_big_fragments_work(start_sitl):
     s = start_sitl(connect=False)
     with receiver(s.instance) as sock:
         frames = receive_frames(sock, sim_s=1.0, at_least=3)
-    assert frames and all((f["width"], f["height"], f["fragments"]) == (320, 240, 55) for f in frames)
-    s = start_sitl("--camera-fragment-bytes", "60000", "--camera-width", "640", "--camera-height", "480",
+    assert frames and all((f["width"], f["height"], f["fragments"]) == (640, 480, 220) for f in frames)
+    s = start_sitl("--camera-fragment-bytes", "60000", "--camera-width", "320", "--camera-height", "240",
                    connect=False)
     with receiver(s.instance) as sock:
         frames = receive_frames(sock, sim_s=1.0, at_least=3)
-    assert frames and all((f["width"], f["height"], f["fragments"]) == (640, 480, 6) for f in frames)
+    assert frames and all((f["width"], f["height"], f["fragments"]) == (320, 240, 2) for f in frames)
 
 
 def test_camera_addr_sends_elsewhere_and_no_camera_sends_nothing(start_sitl):

@@ -729,11 +729,19 @@ impl MarkerDetector {
         }
         self.find_candidates(frame);
         let candidates = std::mem::take(&mut self.candidates);
-        let (expansion, window) = (self.params.candidate_expansion, self.params.candidate_window);
+        let (expansion, window) = (
+            self.params.candidate_expansion,
+            self.params.candidate_window,
+        );
         let found = candidates.iter().find_map(|c| {
             let r = c.side_px / 2.0;
             let [x, y] = c.center_px;
-            let square = [[x - r, y - r], [x + r, y - r], [x + r, y + r], [x - r, y + r]];
+            let square = [
+                [x - r, y - r],
+                [x + r, y - r],
+                [x + r, y + r],
+                [x - r, y + r],
+            ];
             self.search_near(frame, square, expansion, window)
         });
         self.candidates = candidates;
@@ -940,10 +948,7 @@ impl MarkerDetector {
         // some level of the tracking ORB's pyramid.
         let expected_px = side_px * 2.0 / (map.rx + map.ry);
         let coarsest = f64::from(orb.scale_factor).powi(orb.n_levels as i32 - 1);
-        let (lo_px, hi_px) = (
-            expected_px / coarsest * window[0],
-            expected_px * window[1],
-        );
+        let (lo_px, hi_px) = (expected_px / coarsest * window[0], expected_px * window[1]);
         let sizes = self.template.straight.sizes_between(lo_px, hi_px);
         let roi = GrayImage::from_raw(
             u32::try_from(out_w).ok()?,
@@ -1194,35 +1199,82 @@ mod tests {
         assert!(center_error_px(det.detect(&frame(&mut rng, Some(&p))).as_ref(), &p) <= 3.0);
     }
 
+    /// The full-frame search alone (no candidate regions), with or without the upscaled retry.
+    fn full_frame_detector(retry_upscaled_max_pixels: u64) -> MarkerDetector {
+        let params = DetectorParams {
+            candidates: CandidateParams {
+                max_candidates: 0,
+                ..CandidateParams::default()
+            },
+            full_frame_search: true,
+            retry_upscaled_max_pixels,
+            ..DetectorParams::default()
+        };
+        MarkerDetector::new(template().clone(), params)
+    }
+
     #[test]
-    fn finds_a_far_25_px_marker_through_the_upscaled_retry() {
+    fn finds_a_far_25_px_marker_in_a_candidate_region_and_through_the_upscaled_retry() {
         let mut rng = ChaCha8Rng::seed_from_u64(15);
-        let mut det = detector();
-        let mut found = 0;
+        let mut by_candidates = detector();
+        let mut full_frame = full_frame_detector(320 * 240);
+        let (mut found, mut found_full) = (0, 0);
         for _ in 0..6 {
             let (yaw, tilt) = (rng.random_range(0.0..360.0), rng.random_range(0.0..10.0));
             let p = pose(&mut rng, 25.0, yaw, tilt);
-            let d = det.detect(&frame(&mut rng, Some(&p)));
-            if let Some(d) = &d {
-                assert!(center_error_px(Some(d), &p) <= 3.0, "{d:?}");
-                assert!(
-                    d.bbox_px[2] <= (FRAME_W - 1) as f32 && d.bbox_px[3] <= (FRAME_H - 1) as f32
-                );
-                found += 1;
+            let f = frame(&mut rng, Some(&p));
+            for (det, count) in [
+                (&mut by_candidates, &mut found),
+                (&mut full_frame, &mut found_full),
+            ] {
+                if let Some(d) = det.detect(&f) {
+                    assert!(center_error_px(Some(&d), &p) <= 3.0, "{d:?}");
+                    assert!(
+                        d.bbox_px[2] <= (FRAME_W - 1) as f32
+                            && d.bbox_px[3] <= (FRAME_H - 1) as f32
+                    );
+                    *count += 1;
+                }
             }
         }
-        assert!(found >= 4, "found {found} of 6");
-        let no_retry = DetectorParams {
-            retry_upscaled_max_pixels: 0,
-            ..DetectorParams::default()
-        };
-        let mut native = MarkerDetector::new(template().clone(), no_retry);
-        let p = pose(&mut rng, 25.0, 10.0, 0.0);
-        assert_eq!(
-            native.detect(&frame(&mut rng, Some(&p))),
-            None,
-            "too small for one pass"
+        assert!(found >= 5, "found {found} of 6 in candidate regions");
+        assert!(
+            found_full >= 4,
+            "found {found_full} of 6 in the whole frame"
         );
+        let p = pose(&mut rng, 25.0, 10.0, 0.0);
+        let f = frame(&mut rng, Some(&p));
+        assert_eq!(
+            full_frame_detector(0).detect(&f),
+            None,
+            "too small for one full-frame pass"
+        );
+        assert!(center_error_px(detector().detect(&f).as_ref(), &p) <= 3.0);
+    }
+
+    #[test]
+    fn without_candidates_or_full_frame_search_nothing_is_searched() {
+        let mut rng = ChaCha8Rng::seed_from_u64(16);
+        let p = pose(&mut rng, 80.0, 30.0, 5.0);
+        let f = frame(&mut rng, Some(&p));
+        let mut none = MarkerDetector::new(
+            template().clone(),
+            DetectorParams {
+                candidates: CandidateParams {
+                    max_candidates: 0,
+                    ..CandidateParams::default()
+                },
+                ..DetectorParams::default()
+            },
+        );
+        assert_eq!(none.detect(&f), None);
+        assert!(none.candidates(&f).is_empty());
+        let mut det = detector();
+        let candidates = det.candidates(&f).to_vec();
+        assert!(!candidates.is_empty() && candidates.len() <= 6);
+        assert!(candidates.windows(2).all(|c| c[0].score >= c[1].score));
+        assert!(det.candidates(&GrayImage::new(0, 0)).is_empty());
+        assert!(center_error_px(det.detect(&f).as_ref(), &p) <= 3.0);
     }
 
     #[test]

@@ -160,12 +160,9 @@ fn main() {
             let t = Instant::now();
             let out = lvs.process(&frame);
             lvs_us.push(t.elapsed().as_secs_f64() * 1e6);
-            let corners = sitl::camera::views::marker_corners_ned_m(
-                &scene.ugv,
-                &ugv,
-                camera.marker_side_m(),
-            )
-            .map(|c| camera.project(&scene, &c));
+            let corners =
+                sitl::camera::views::marker_corners_ned_m(&scene.ugv, &ugv, camera.marker_side_m())
+                    .map(|c| camera.project(&scene, &c));
             let inside = corners.iter().all(|p| {
                 p.is_some_and(|(u, v)| {
                     u >= 1.0 && v >= 1.0 && u <= f64::from(w) - 1.0 && v <= f64::from(h) - 1.0

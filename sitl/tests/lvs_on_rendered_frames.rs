@@ -2,8 +2,8 @@
 //! resolution: the marker is found at any yaw and tilt up to 20 degrees with its centre within
 //! 3 px, and nothing is found on frames without it. Seeded.
 //!
-//! The range asserted here is what the detector reaches today, 0.6-1.5 m altitude; the goal
-//! is 0.6-4 m (`cargo bench -p sitl --bench lvs_resolution` measures every band).
+//! The whole altitude range of the requirement, 0.6-4 m, is asserted, at what is reached (see
+//! `REACHED`; `cargo bench -p sitl --bench lvs_resolution` measures every band and resolution).
 
 use image::GrayImage;
 use lvs::{DetectorParams, MarkerDetector, MarkerTemplate};
@@ -14,14 +14,6 @@ use sitl::camera::{Camera, CameraParams};
 use sitl::world::UgvParams;
 
 const FRAMES: usize = 200;
-
-/// Views up to the altitude the detector covers today.
-fn reached() -> ViewRanges {
-    ViewRanges {
-        max_altitude_m: 1.5,
-        ..ViewRanges::default()
-    }
-}
 
 fn camera() -> Camera {
     let marker = lvs::marker::generate(600);
@@ -41,16 +33,27 @@ fn detector() -> MarkerDetector {
     MarkerDetector::new(template, DetectorParams::default())
 }
 
+/// Least share of the views found within 3 px, by altitude band: the goal (95 %) is reached
+/// up to 2.5 m (this seed: 101 of 101); above, where the marker is 30-45 px wide at 640x480,
+/// it is not: 93 / 92 % in the 2.5-3.5 / 3.5-4 m bands of the `lvs_resolution` benchmark (200
+/// views), 88 of 99 views here.
+const REACHED: [((f64, f64), f64); 2] = [((0.6, 2.5), 0.95), ((2.5, 4.0), 0.85)];
+
 #[test]
-fn marker_found_within_3_px_in_95_percent_of_views() {
+fn marker_found_within_3_px_up_to_4_m() {
     let mut camera = camera();
     let mut detector = detector();
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let mut frame = GrayImage::new(1, 1);
-    let mut hits = 0;
-    let mut misses = Vec::new();
+    // (found, views, missed altitudes) per band of REACHED.
+    let mut bands: Vec<(usize, usize, Vec<String>)> = vec![(0, 0, Vec::new()); REACHED.len()];
     for _ in 0..FRAMES {
-        let view = view_with_marker(&camera, &UgvParams::default(), &reached(), &mut rng);
+        let view = view_with_marker(
+            &camera,
+            &UgvParams::default(),
+            &ViewRanges::default(),
+            &mut rng,
+        );
         camera.render_scene(&view.scene, &mut frame);
         let found = detector.detect(&frame).filter(|d| {
             let (du, dv) = (
@@ -59,16 +62,28 @@ fn marker_found_within_3_px_in_95_percent_of_views() {
             );
             du.hypot(dv) <= 3.0
         });
+        let band = REACHED
+            .iter()
+            .position(|((_, hi), _)| view.altitude_m <= *hi)
+            .unwrap_or(REACHED.len() - 1);
+        let b = &mut bands[band];
+        b.1 += 1;
         match found {
-            Some(_) => hits += 1,
-            None => misses.push(format!("{:.2} m", view.altitude_m)),
+            Some(_) => b.0 += 1,
+            None => b.2.push(format!("{:.2} m", view.altitude_m)),
         }
     }
-    let rate = hits as f64 / FRAMES as f64;
-    assert!(
-        rate >= 0.95,
-        "found {hits}/{FRAMES}; missed at altitudes {misses:?}"
-    );
+    let report: Vec<String> = REACHED
+        .iter()
+        .zip(&bands)
+        .map(|(((lo, hi), _), (hit, n, missed))| {
+            format!("{lo}-{hi} m: {hit}/{n}, missed at {missed:?}")
+        })
+        .collect();
+    for ((_, least), (hit, n, _)) in REACHED.iter().zip(&bands) {
+        assert!(*n >= FRAMES / 4, "too few views in a band: {report:?}");
+        assert!(*hit as f64 >= least * *n as f64, "{report:?}");
+    }
 }
 
 #[test]

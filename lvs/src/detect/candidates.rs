@@ -332,7 +332,10 @@ mod tests {
             let f = frame_with_pattern(w, h, x0, y0, side);
             finder.find(&f, w, h, &p, &mut out);
             let best = out.first().expect("a candidate");
-            let centre = [x0 as f64 + (side as f64 - 1.0) / 2.0, y0 as f64 + (side as f64 - 1.0) / 2.0];
+            let centre = [
+                x0 as f64 + (side as f64 - 1.0) / 2.0,
+                y0 as f64 + (side as f64 - 1.0) / 2.0,
+            ];
             let off = (best.center_px[0] - centre[0]).hypot(best.center_px[1] - centre[1]);
             assert!(off <= 0.2 * side as f64, "{side} px: {best:?}");
             assert!(

@@ -79,9 +79,11 @@ struct GroundPoint {
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CameraParams {
-    /// Image width, pixels (default 320; the final default is still to be measured).
+    /// Image width, pixels (default 640: chosen by measurement, the smallest of the measured
+    /// resolutions at which the LVS finds the marker up to 4 m; see the README and the
+    /// `lvs_resolution` benchmark).
     pub width_px: u32,
-    /// Image height, pixels (default 240).
+    /// Image height, pixels (default 480).
     pub height_px: u32,
     /// Horizontal field of view, degrees (default 120, the paper's wide-angle FPV camera).
     pub fov_deg: f64,
@@ -98,8 +100,8 @@ pub struct CameraParams {
 impl Default for CameraParams {
     fn default() -> Self {
         Self {
-            width_px: 320,
-            height_px: 240,
+            width_px: 640,
+            height_px: 480,
             fov_deg: 120.0,
             rate_hz: 30.0,
             noise_std: 0.0,

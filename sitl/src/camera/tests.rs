@@ -57,14 +57,14 @@ fn defaults_are_documented_values_and_validate() {
     let p = CameraParams::default();
     assert_eq!(
         (p.width_px, p.height_px, p.fov_deg, p.rate_hz),
-        (320, 240, 120.0, 30.0)
+        (640, 480, 120.0, 30.0)
     );
     assert_eq!(
         (p.noise_std, p.blur_radius_px, p.exposure_gain),
         (0.0, 0, 1.0)
     );
     assert!(p.validate().is_ok());
-    assert!((p.focal_length_px() - 160.0 / 3f64.sqrt()).abs() < 1e-9);
+    assert!((p.focal_length_px() - 320.0 / 3f64.sqrt()).abs() < 1e-9);
     let bad = [
         CameraParams { width_px: 0, ..p },
         CameraParams {
