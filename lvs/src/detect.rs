@@ -517,6 +517,10 @@ pub struct DetectorParams {
     /// [`TrackParams::template_window`]). Default [0.6, 1.6]: the window side is the marker's
     /// size only to within the window step and the perspective.
     pub candidate_window: [f64; 2],
+    /// ORB settings for candidate regions. Default: 300 features on 3 levels (the marker's
+    /// size is known only roughly), edge threshold 16 as for frames: on 200 rendered 640x480
+    /// views it finds 8 of the 10 markers that 150 features on one level (tracking's) miss.
+    pub candidate_orb: OrbParams,
     /// Whether acquisition searches the whole frame when no candidate region holds the marker.
     /// Default false: see [`MarkerDetector::detect`].
     pub full_frame_search: bool,
@@ -602,7 +606,13 @@ impl Default for DetectorParams {
             tracking: TrackParams::default(),
             candidates: CandidateParams::default(),
             candidate_expansion: 1.6,
-            candidate_window: [0.6, 1.6],
+            candidate_window: [0.75, 1.35],
+            candidate_orb: OrbParams {
+                n_features: 300,
+                n_levels: 3,
+                edge_threshold_px: 16,
+                ..OrbParams::default()
+            },
             full_frame_search: false,
         }
     }
@@ -636,6 +646,15 @@ impl RoiMap {
     }
 }
 
+/// What a region search is for, which picks its ORB.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Search {
+    /// Near a previous detection ([`TrackParams::orb`]).
+    Tracking,
+    /// In a candidate region ([`DetectorParams::candidate_orb`]).
+    Candidate,
+}
+
 /// Which template descriptors a search matches against.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Views {
@@ -654,6 +673,8 @@ pub struct MarkerDetector {
     orb: Orb,
     /// ORB for tracking ROIs (`params.tracking.orb`).
     track_orb: Orb,
+    /// ORB for candidate regions (`params.candidate_orb`).
+    candidate_orb: Orb,
     matcher: Matcher,
     ransac: Ransac,
     keypoints: Vec<Keypoint>,
@@ -680,6 +701,7 @@ impl MarkerDetector {
         Self {
             orb: Orb::new(params.orb.clone()),
             track_orb: Orb::new(params.tracking.orb.clone()),
+            candidate_orb: Orb::new(params.candidate_orb.clone()),
             matcher: Matcher::new(params.matching),
             ransac: Ransac::new(params.ransac),
             template,
@@ -742,7 +764,7 @@ impl MarkerDetector {
                 [x + r, y + r],
                 [x - r, y + r],
             ];
-            self.search_near(frame, square, expansion, window)
+            self.search_near(frame, square, expansion, window, Search::Candidate)
         });
         self.candidates = candidates;
         if found.is_some() || !self.params.full_frame_search {
@@ -813,20 +835,21 @@ impl MarkerDetector {
             .map(|c| [f64::from(c[0]), f64::from(c[1])]);
         let tp = &self.params.tracking;
         let (expansion, window) = (tp.roi_expansion, tp.template_window);
-        self.search_near(frame, corners, expansion, window)
+        self.search_near(frame, corners, expansion, window, Search::Tracking)
     }
 
     /// Searches the region around `corners` (where the marker is expected, frame pixels): the
     /// quadrilateral's bounding box expanded by `expansion` (or by `min_margin_px` plus ORB's
     /// border if that is more), clipped to the frame and resampled as [`TrackParams`]
-    /// describes, with the tracking ORB, against the straight template views of the sides in
-    /// `window` x the expected side, then every view of them.
+    /// describes, with the ORB of `purpose`, against the straight template views of the sides
+    /// in `window` x the expected side, then every view of them.
     fn search_near(
         &mut self,
         frame: &GrayImage,
         corners: [Point; 4],
         expansion: f64,
         window: [f64; 2],
+        purpose: Search,
     ) -> Option<Detection> {
         let (w, h) = frame.dimensions();
         if !self.accepts(w, h) {
@@ -875,7 +898,11 @@ impl MarkerDetector {
         );
         // ORB keeps no keypoint within its border of the searched image: an upper bound of it
         // (the rotated 31 px pattern reaches patch / 2 x sqrt 2), in frame pixels.
-        let orb = self.track_orb.params();
+        let roi_orb = match purpose {
+            Search::Tracking => &mut self.track_orb,
+            Search::Candidate => &mut self.candidate_orb,
+        };
+        let orb = roi_orb.params().clone();
         let border_px = (orb.edge_threshold_px as f64)
             .max((orb.patch_size_px as f64 / 2.0 * std::f64::consts::SQRT_2).ceil())
             / scale;
@@ -955,8 +982,11 @@ impl MarkerDetector {
             u32::try_from(out_h).ok()?,
             std::mem::take(&mut self.resampled),
         )?;
-        self.track_orb
-            .detect_and_compute(&roi, &mut self.keypoints, &mut self.descriptors);
+        let roi_orb = match purpose {
+            Search::Tracking => &mut self.track_orb,
+            Search::Candidate => &mut self.candidate_orb,
+        };
+        roi_orb.detect_and_compute(&roi, &mut self.keypoints, &mut self.descriptors);
         let roi_size = roi.dimensions();
         self.resampled = roi.into_raw();
         let mut found = self.locate(Views::Straight, sizes, map, roi_size, w, h);

@@ -49,7 +49,7 @@ impl Default for CandidateParams {
             ring_fraction: 0.25,
             min_score: 0.1,
             min_density: 0.2,
-            max_candidates: 6,
+            max_candidates: 3,
         }
     }
 }
@@ -74,6 +74,8 @@ pub(super) struct CandidateFinder {
     built: usize,
     /// Integral image of the edge map of the level being searched, `(w + 1) x (h + 1)`.
     integral: Vec<u32>,
+    /// One row's edge flags.
+    edges: Vec<u8>,
     /// Every window that passed the thresholds, before suppression.
     scored: Vec<Candidate>,
 }
@@ -125,7 +127,14 @@ impl CandidateFinder {
                 if lw < 2 || lh < 2 {
                     break;
                 }
-                edge_integral(src, lw, lh, params.edge_threshold, &mut self.integral);
+                edge_integral(
+                    src,
+                    lw,
+                    lh,
+                    params.edge_threshold,
+                    &mut self.integral,
+                    &mut self.edges,
+                );
                 searched_level = level;
             }
             let (lw, lh) = match level {
@@ -259,32 +268,41 @@ fn score_windows(
 /// The integral image of the edge map of the row-major `w` x `h` `pixels` into `integral`
 /// (`(w + 1) x (h + 1)`; see [`CandidateParams::edge_threshold`]); the last column and row,
 /// which have no forward neighbour, are never edges.
-fn edge_integral(pixels: &[u8], w: usize, h: usize, threshold: u16, integral: &mut Vec<u32>) {
+fn edge_integral(
+    pixels: &[u8],
+    w: usize,
+    h: usize,
+    threshold: u16,
+    integral: &mut Vec<u32>,
+    edges: &mut Vec<u8>,
+) {
     let stride = w + 1;
     integral.clear();
     integral.resize(stride * (h + 1), 0);
     for y in 0..h {
-        let row = &pixels[y * w..][..w];
-        let below = if y + 1 < h {
-            &pixels[(y + 1) * w..][..w]
-        } else {
-            row
-        };
-        let mut run = 0u32;
         let (done, rest) = integral.split_at_mut((y + 1) * stride);
         let above = &done[y * stride..];
         let current = &mut rest[..stride];
-        for x in 0..w {
-            let edge = if x + 1 < w && y + 1 < h {
-                let dx = u16::from(row[x + 1].abs_diff(row[x]));
-                let dy = u16::from(below[x].abs_diff(row[x]));
-                u32::from(dx + dy >= threshold)
-            } else {
-                0
-            };
-            run += edge;
-            current[x + 1] = above[x + 1] + run;
+        if y + 1 == h {
+            current.copy_from_slice(above);
+            continue;
         }
+        let row = &pixels[y * w..][..w];
+        let below = &pixels[(y + 1) * w..][..w];
+        // Columns 0..w - 1 have a right neighbour; the last column is never an edge. The
+        // edge flags first (a loop the compiler vectorises), then the running sums.
+        edges.clear();
+        edges.extend(row.windows(2).zip(below).map(|(pair, &b)| {
+            let dx = u16::from(pair[1].abs_diff(pair[0]));
+            let dy = u16::from(b.abs_diff(pair[0]));
+            u8::from(dx + dy >= threshold)
+        }));
+        let mut run = 0u32;
+        for ((out, &up), &e) in current[1..].iter_mut().zip(&above[1..]).zip(edges.iter()) {
+            run += u32::from(e);
+            *out = up + run;
+        }
+        current[w] = above[w] + run;
     }
 }
 
@@ -314,11 +332,11 @@ mod tests {
         let mut f = vec![100u8; 4 * 3];
         f[1] = 200; // steps of 100 to its left neighbour's right and below
         let mut integral = Vec::new();
-        edge_integral(&f, 4, 3, 60, &mut integral);
+        edge_integral(&f, 4, 3, 60, &mut integral, &mut Vec::new());
         // Edges at (0, 0) (dx = 100) and (1, 0) (dx = 100, dy = 100): 2 in all.
         assert_eq!(integral[3 * 5 + 4], 2);
         assert_eq!(integral[5 + 1], 1);
-        edge_integral(&f, 4, 3, 250, &mut integral);
+        edge_integral(&f, 4, 3, 250, &mut integral, &mut Vec::new());
         assert_eq!(integral[3 * 5 + 4], 0);
     }
 
