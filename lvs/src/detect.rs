@@ -1,5 +1,12 @@
-//! Finding the landing marker in a camera frame: ORB features of the frame, matched against a
-//! multi-scale template of the marker, localised by a RANSAC homography and checked for sanity.
+//! Finding the landing marker in a camera frame: ORB features, matched against a multi-scale
+//! template of the marker, localised by a RANSAC homography and checked for sanity.
+//!
+//! ORB runs only where the marker may be, on a region resampled so that the marker is 50 to
+//! 100 px wide there (a far marker is too small for ORB's 31 px patches at the frame's own
+//! scale): around the previous detection when tracking ([`MarkerDetector::track`]), in the
+//! candidate regions of an edge-density blob detector when acquiring ([`MarkerDetector::detect`],
+//! see [`CandidateParams`]). The whole frame can still be searched as a fallback
+//! (`DetectorParams::full_frame_search`).
 //!
 //! Coordinates are pixels with pixel centres on integers (as ORB's keypoints): the image covers
 //! `[-0.5, w - 0.5] x [-0.5, h - 0.5]`. Template coordinates are pixels of the marker image given
@@ -470,7 +477,8 @@ pub struct Detection {
     pub confidence: f32,
 }
 
-/// Detector settings. `Default` is tuned for 320x240 frames of a 120° downward camera.
+/// Detector settings. `Default` is tuned on rendered 640x480 frames of a 120° downward camera
+/// (the `lvs_resolution` benchmark of `sitl`) and the synthetic frames of the tests.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DetectorParams {
     /// ORB settings for frames. Default: OpenCV's, with 1000 features (the marker has to win
@@ -499,8 +507,9 @@ pub struct DetectorParams {
     pub confident_points: usize,
     /// Frames with more pixels than this are refused (no detection). Default 4096 x 4096.
     pub max_frame_pixels: u64,
-    /// A frame with at most this many pixels in which nothing is found is searched again
-    /// upscaled 2x (bilinear), so that a far, small marker fits ORB's 31 px patch: at 320x240
+    /// With `full_frame_search`, a frame with at most this many pixels in which nothing is
+    /// found is searched again upscaled 2x (bilinear), so that a far, small marker fits ORB's
+    /// 31 px patch: at 320x240
     /// this lifts 30 px markers from 20 % to 94 % and 20 px ones from 0 to 48 % (see the report
     /// test), with no false detection more. Costs a second, 4x larger pass on frames where the
     /// marker is not found (about 3x the time of a single pass); 0 disables. Default 320 x 240.
@@ -522,7 +531,8 @@ pub struct DetectorParams {
     /// views it finds 8 of the 10 markers that 150 features on one level (tracking's) miss.
     pub candidate_orb: OrbParams,
     /// Whether acquisition searches the whole frame when no candidate region holds the marker.
-    /// Default false: see [`MarkerDetector::detect`].
+    /// Default false: on rendered 640x480 views a candidate region holds the marker in every
+    /// view, and the full-frame pass costs 20-28 ms on every frame without the marker.
     pub full_frame_search: bool,
 }
 

@@ -2,8 +2,9 @@
 //! resolution: the marker is found at any yaw and tilt up to 20 degrees with its centre within
 //! 3 px, and nothing is found on frames without it. Seeded.
 //!
-//! The whole altitude range of the requirement, 0.6-4 m, is asserted, at what is reached (see
-//! `REACHED`; `cargo bench -p sitl --bench lvs_resolution` measures every band and resolution).
+//! The whole altitude range of the requirement, 0.6-4 m, is asserted: the marker found in 95 %
+//! of the views, and in each half of the range at what is reached (see `REACHED`;
+//! `cargo bench -p sitl --bench lvs_resolution` measures every band and resolution).
 
 use image::GrayImage;
 use lvs::{DetectorParams, MarkerDetector, MarkerTemplate};
@@ -33,11 +34,12 @@ fn detector() -> MarkerDetector {
     MarkerDetector::new(template, DetectorParams::default())
 }
 
-/// Least share of the views found within 3 px, by altitude band: the goal (95 %) is reached
-/// up to 2.5 m (this seed: 101 of 101); above, where the marker is 30-45 px wide at 640x480,
-/// it is not: 93 / 92 % in the 2.5-3.5 / 3.5-4 m bands of the `lvs_resolution` benchmark (200
-/// views), 88 of 99 views here.
-const REACHED: [((f64, f64), f64); 2] = [((0.6, 2.5), 0.95), ((2.5, 4.0), 0.85)];
+/// Least share of all the views found within 3 px: the goal.
+const GOAL: f64 = 0.95;
+/// Least share by altitude band. Up to 2.5 m, the goal; above, where the marker is 30-45 px
+/// wide at 640x480, a little less: 97 / 96 % in the 2.5-3.5 / 3.5-4 m bands of the
+/// `lvs_resolution` benchmark (200 views), 93 of 99 views with this test's seed.
+const REACHED: [((f64, f64), f64); 2] = [((0.6, 2.5), 0.95), ((2.5, 4.0), 0.90)];
 
 #[test]
 fn marker_found_within_3_px_up_to_4_m() {
@@ -84,6 +86,11 @@ fn marker_found_within_3_px_up_to_4_m() {
         assert!(*n >= FRAMES / 4, "too few views in a band: {report:?}");
         assert!(*hit as f64 >= least * *n as f64, "{report:?}");
     }
+    let hits: usize = bands.iter().map(|b| b.0).sum();
+    assert!(
+        hits as f64 >= GOAL * FRAMES as f64,
+        "{hits}/{FRAMES}: {report:?}"
+    );
 }
 
 #[test]
