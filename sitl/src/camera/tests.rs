@@ -109,10 +109,10 @@ fn defaults_are_documented_values_and_validate() {
 
 #[test]
 fn params_load_from_toml_with_defaults() {
-    let p: CameraParams = toml::from_str("width_px = 640\nnoise_std = 2.5").expect("valid TOML");
-    assert_eq!(p.width_px, 640);
+    let p: CameraParams = toml::from_str("width_px = 320\nnoise_std = 2.5").expect("valid TOML");
+    assert_eq!(p.width_px, 320);
     assert_eq!(p.noise_std, 2.5);
-    assert_eq!(p.height_px, 240);
+    assert_eq!(p.height_px, 480);
     assert!(toml::from_str::<CameraParams>("colour = true").is_err());
 }
 
