@@ -310,14 +310,14 @@ fn edge_integral(
 mod tests {
     use super::*;
 
-    /// A `w` x `h` frame of grey 120 with a checkerboard of `cell` px cells over `side` px at
-    /// (x0, y0).
+    /// A `w` x `h` frame of grey 120 with a checkerboard over `side` px at (x0, y0), of cells a
+    /// twelfth of that (at least 3 px), as the marker's blocks scale with it.
     fn frame_with_pattern(w: usize, h: usize, x0: usize, y0: usize, side: usize) -> Vec<u8> {
         let mut f = vec![120u8; w * h];
         for y in y0..y0 + side {
             for x in x0..x0 + side {
-                let cell = 3;
-                f[y * w + x] = if ((x - x0) / cell + (y - y0) / cell) % 2 == 0 {
+                let cell = (side / 12).max(3);
+                f[y * w + x] = if ((x - x0) / cell + (y - y0) / cell).is_multiple_of(2) {
                     20
                 } else {
                     230
@@ -346,7 +346,7 @@ mod tests {
         let mut finder = CandidateFinder::default();
         let mut out = Vec::new();
         let p = CandidateParams::default();
-        for (x0, y0, side) in [(40, 30, 40), (200, 120, 70), (10, 150, 24)] {
+        for (x0, y0, side) in [(40, 30, 40), (200, 120, 70), (10, 150, 24), (60, 20, 200)] {
             let f = frame_with_pattern(w, h, x0, y0, side);
             finder.find(&f, w, h, &p, &mut out);
             let best = out.first().expect("a candidate");
