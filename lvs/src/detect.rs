@@ -523,8 +523,10 @@ pub struct DetectorParams {
     /// this. Default 1.6.
     pub candidate_expansion: f64,
     /// The template sides matched in a candidate region, as factors of the window side (as
-    /// [`TrackParams::template_window`]). Default [0.6, 1.6]: the window side is the marker's
-    /// size only to within the window step and the perspective.
+    /// [`TrackParams::template_window`]; the lower bound applies at the coarsest of
+    /// `candidate_orb`'s levels). Default [0.75, 1.35]: the window side is the marker's size only
+    /// to within the window step and the perspective; [0.6, 1.6] found the same markers on
+    /// 200 rendered 640x480 views at a third more acquisition time (median 6.3 vs 4.7 ms).
     pub candidate_window: [f64; 2],
     /// ORB settings for candidate regions. Default: 300 features on 3 levels (the marker's
     /// size is known only roughly), edge threshold 16 as for frames: on 200 rendered 640x480
@@ -1311,7 +1313,7 @@ mod tests {
         assert!(none.candidates(&f).is_empty());
         let mut det = detector();
         let candidates = det.candidates(&f).to_vec();
-        assert!(!candidates.is_empty() && candidates.len() <= 6);
+        assert!(!candidates.is_empty() && candidates.len() <= 3);
         assert!(candidates.windows(2).all(|c| c[0].score >= c[1].score));
         assert!(det.candidates(&GrayImage::new(0, 0)).is_empty());
         assert!(center_error_px(det.detect(&f).as_ref(), &p) <= 3.0);
