@@ -7,8 +7,9 @@
 //! as the marker's estimated size. The detector then searches only those regions, resampled so
 //! that ORB sees the marker at a size it describes well.
 //!
-//! Cost: one pass over the frame for the edge map and its integral image, then a few constant
-//! time box sums per window (see the `lvs` benchmark).
+//! Cost: one pass over the frame (and its halves) for the edge map and its integral image,
+//! then a few constant-time box sums per window: about 0.8 ms of a 640x480 acquisition on one
+//! core (a `perf` profile of acquisitions on rendered frames without the marker).
 
 /// How candidates are found. `Default` was chosen on rendered frames (the `lvs_resolution`
 /// benchmark of `sitl`).
