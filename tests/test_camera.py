@@ -128,6 +128,8 @@ def test_camera_addr_sends_elsewhere_and_no_camera_sends_nothing(start_sitl):
     probe.close()
     s = start_sitl("--camera-addr", f"127.0.0.1:{port}", connect=False)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    # A 640x480 frame is 300 kB of datagrams: more than the default receive buffer holds.
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     sock.bind(("127.0.0.1", port))
     sock.settimeout(0.2)
     with sock, receiver(s.instance) as default:
@@ -183,7 +185,7 @@ def test_bad_camera_arguments_fail_with_one_clear_line(tmp_path):
     a_file.write_text("not a directory")
     for args, expect in [
         (["--save-frames", str(a_file / "frames")], "cannot create the --save-frames directory"),
-        (["--camera-width", "0"], "image size 0x240"),
+        (["--camera-width", "0"], "image size 0x480"),
         (["--camera-fov-deg", "190"], "field of view"),
         (["--camera-addr", "nonsense"], "--camera-addr nonsense"),
         (["--camera-fragment-bytes", "0"], "fragment size 0"),
