@@ -1,5 +1,12 @@
-//! Finding the landing marker in a camera frame: ORB features of the frame, matched against a
-//! multi-scale template of the marker, localised by a RANSAC homography and checked for sanity.
+//! Finding the landing marker in a camera frame: ORB features, matched against a multi-scale
+//! template of the marker, localised by a RANSAC homography and checked for sanity.
+//!
+//! ORB runs only where the marker may be, on a region resampled so that the marker is 50 to
+//! 100 px wide there (a far marker is too small for ORB's 31 px patches at the frame's own
+//! scale): around the previous detection when tracking ([`MarkerDetector::track`]), in the
+//! candidate regions of an edge-density blob detector when acquiring ([`MarkerDetector::detect`],
+//! see [`CandidateParams`]). The whole frame can still be searched as a fallback
+//! (`DetectorParams::full_frame_search`).
 //!
 //! Coordinates are pixels with pixel centres on integers (as ORB's keypoints): the image covers
 //! `[-0.5, w - 0.5] x [-0.5, h - 0.5]`. Template coordinates are pixels of the marker image given
@@ -15,6 +22,9 @@ use crate::matching::{Match, MatchParams, Matcher};
 use crate::orb::{Descriptor, Keypoint, Orb, OrbParams};
 use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
 
+pub use candidates::{Candidate, CandidateParams};
+
+mod candidates;
 mod resample;
 #[doc(hidden)]
 pub mod testframes;
@@ -467,7 +477,8 @@ pub struct Detection {
     pub confidence: f32,
 }
 
-/// Detector settings. `Default` is tuned for 320x240 frames of a 120° downward camera.
+/// Detector settings. `Default` is tuned on rendered 640x480 frames of a 120° downward camera
+/// (the `lvs_resolution` benchmark of `sitl`) and the synthetic frames of the tests.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DetectorParams {
     /// ORB settings for frames. Default: OpenCV's, with 1000 features (the marker has to win
@@ -496,14 +507,35 @@ pub struct DetectorParams {
     pub confident_points: usize,
     /// Frames with more pixels than this are refused (no detection). Default 4096 x 4096.
     pub max_frame_pixels: u64,
-    /// A frame with at most this many pixels in which nothing is found is searched again
-    /// upscaled 2x (bilinear), so that a far, small marker fits ORB's 31 px patch: at 320x240
+    /// With `full_frame_search`, a frame with at most this many pixels in which nothing is
+    /// found is searched again upscaled 2x (bilinear), so that a far, small marker fits ORB's
+    /// 31 px patch: at 320x240
     /// this lifts 30 px markers from 20 % to 94 % and 20 px ones from 0 to 48 % (see the report
     /// test), with no false detection more. Costs a second, 4x larger pass on frames where the
     /// marker is not found (about 3x the time of a single pass); 0 disables. Default 320 x 240.
     pub retry_upscaled_max_pixels: u64,
     /// How [`MarkerDetector::track`] searches near a previous detection.
     pub tracking: TrackParams,
+    /// How acquisition ([`MarkerDetector::detect`]) finds the regions it searches first.
+    pub candidates: CandidateParams,
+    /// Each candidate region is searched as tracking searches near a previous detection (see
+    /// [`TrackParams`]), the candidate's window standing for the marker: its box expanded by
+    /// this. Default 1.6.
+    pub candidate_expansion: f64,
+    /// The template sides matched in a candidate region, as factors of the window side (as
+    /// [`TrackParams::template_window`]; the lower bound applies at the coarsest of
+    /// `candidate_orb`'s levels). Default [0.75, 1.35]: the window side is the marker's size only
+    /// to within the window step and the perspective; [0.6, 1.6] found the same markers on
+    /// 200 rendered 640x480 views at a third more acquisition time (median 6.3 vs 4.7 ms).
+    pub candidate_window: [f64; 2],
+    /// ORB settings for candidate regions. Default: 300 features on 3 levels (the marker's
+    /// size is known only roughly), edge threshold 16 as for frames: on 200 rendered 640x480
+    /// views it finds 8 of the 10 markers that 150 features on one level (tracking's) miss.
+    pub candidate_orb: OrbParams,
+    /// Whether acquisition searches the whole frame when no candidate region holds the marker.
+    /// Default false: on rendered 640x480 views a candidate region holds the marker in every
+    /// view, and the full-frame pass costs 20-28 ms on every frame without the marker.
+    pub full_frame_search: bool,
 }
 
 /// Tracking settings: [`MarkerDetector::track`] searches only a region of interest (ROI) around
@@ -528,10 +560,13 @@ pub struct TrackParams {
     /// A marker wider than this (the previous quadrilateral's mean side) is searched downscaled
     /// (area average) to this width, pixels. Default 100.
     pub working_side_px: f64,
-    /// A marker narrower than this is searched upscaled 2x (bilinear; never more), pixels.
-    /// Default 50: markers of 25 to 50 px are searched at 50 to 100 px, wider ones as they are
-    /// up to `working_side_px`.
+    /// A marker narrower than this is searched upscaled 2x (bilinear), and again 2x while it
+    /// is still narrower, up to `max_upscale` in all, pixels. Default 50: markers of 25 to 50 px
+    /// are searched at 50 to 100 px, of 12.5 to 25 px at 50 to 100 px (4x), wider ones as they
+    /// are up to `working_side_px`.
     pub upscale_below_px: f64,
+    /// The largest upscale, a power of two (1: never upscale). Default 4.
+    pub max_upscale: u32,
     /// The template sides matched, as factors of the marker's expected side in the ROI: from
     /// `[0]` x that side at ORB's coarsest level (side / scale_factor^(n_levels - 1)) up to
     /// `[1]` x that side. Default [0.8, 1.25]: the template sides step by 1.2, the marker may
@@ -550,6 +585,7 @@ impl Default for TrackParams {
             min_margin_px: 8.0,
             working_side_px: 100.0,
             upscale_below_px: 50.0,
+            max_upscale: 4,
             template_window: [0.8, 1.25],
             orb: OrbParams {
                 n_features: 150,
@@ -580,6 +616,16 @@ impl Default for DetectorParams {
             max_frame_pixels: 4096 * 4096,
             retry_upscaled_max_pixels: 320 * 240,
             tracking: TrackParams::default(),
+            candidates: CandidateParams::default(),
+            candidate_expansion: 1.6,
+            candidate_window: [0.75, 1.35],
+            candidate_orb: OrbParams {
+                n_features: 300,
+                n_levels: 3,
+                edge_threshold_px: 16,
+                ..OrbParams::default()
+            },
+            full_frame_search: false,
         }
     }
 }
@@ -612,6 +658,15 @@ impl RoiMap {
     }
 }
 
+/// What a region search is for, which picks its ORB.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Search {
+    /// Near a previous detection ([`TrackParams::orb`]).
+    Tracking,
+    /// In a candidate region ([`DetectorParams::candidate_orb`]).
+    Candidate,
+}
+
 /// Which template descriptors a search matches against.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Views {
@@ -630,6 +685,8 @@ pub struct MarkerDetector {
     orb: Orb,
     /// ORB for tracking ROIs (`params.tracking.orb`).
     track_orb: Orb,
+    /// ORB for candidate regions (`params.candidate_orb`).
+    candidate_orb: Orb,
     matcher: Matcher,
     ransac: Ransac,
     keypoints: Vec<Keypoint>,
@@ -645,6 +702,9 @@ pub struct MarkerDetector {
     /// Scratch row of the 2x upscale.
     upscale_rows: Vec<u16>,
     area: resample::AreaScratch,
+    finder: candidates::CandidateFinder,
+    /// The current frame's candidate regions, best first.
+    candidates: Vec<Candidate>,
 }
 
 impl MarkerDetector {
@@ -653,6 +713,7 @@ impl MarkerDetector {
         Self {
             orb: Orb::new(params.orb.clone()),
             track_orb: Orb::new(params.tracking.orb.clone()),
+            candidate_orb: Orb::new(params.candidate_orb.clone()),
             matcher: Matcher::new(params.matching),
             ransac: Ransac::new(params.ransac),
             template,
@@ -667,6 +728,8 @@ impl MarkerDetector {
             crop: Vec::new(),
             upscale_rows: Vec::new(),
             area: resample::AreaScratch::default(),
+            finder: candidates::CandidateFinder::default(),
+            candidates: Vec::new(),
         }
     }
 
@@ -687,12 +750,37 @@ impl MarkerDetector {
 
     /// Finds the marker in `frame` (acquisition: no prior knowledge), or `None` if it is not
     /// there, not found with enough support, or the frame is empty or larger than
-    /// `max_frame_pixels`. Small frames without a find are searched again upscaled (see
+    /// `max_frame_pixels`. First the candidate regions ([`MarkerDetector::candidates`]), best
+    /// first, each searched as tracking searches near a previous detection (resampled so that
+    /// the marker is 50 to 100 px wide, see [`TrackParams`]): the first region that holds the
+    /// marker gives the detection. Then, with `full_frame_search`, the whole frame (the frame
+    /// ORB against every template descriptor), and small frames again upscaled (see
     /// `retry_upscaled_max_pixels`). Deterministic; never panics.
     pub fn detect(&mut self, frame: &GrayImage) -> Option<Detection> {
         let (w, h) = frame.dimensions();
         if !self.accepts(w, h) {
             return None;
+        }
+        self.find_candidates(frame);
+        let candidates = std::mem::take(&mut self.candidates);
+        let (expansion, window) = (
+            self.params.candidate_expansion,
+            self.params.candidate_window,
+        );
+        let found = candidates.iter().find_map(|c| {
+            let r = c.side_px / 2.0;
+            let [x, y] = c.center_px;
+            let square = [
+                [x - r, y - r],
+                [x + r, y - r],
+                [x + r, y + r],
+                [x - r, y + r],
+            ];
+            self.search_near(frame, square, expansion, window, Search::Candidate)
+        });
+        self.candidates = candidates;
+        if found.is_some() || !self.params.full_frame_search {
+            return found;
         }
         if let Some(found) = self.acquire_at(frame, RoiMap::IDENTITY, w, h) {
             return Some(found);
@@ -718,6 +806,29 @@ impl MarkerDetector {
         found
     }
 
+    /// The regions of `frame` that acquisition searches first, best first (see
+    /// [`CandidateParams`]); empty for a frame the detector refuses.
+    pub fn candidates(&mut self, frame: &GrayImage) -> &[Candidate] {
+        let (w, h) = frame.dimensions();
+        if self.accepts(w, h) {
+            self.find_candidates(frame);
+        } else {
+            self.candidates.clear();
+        }
+        &self.candidates
+    }
+
+    fn find_candidates(&mut self, frame: &GrayImage) {
+        let (w, h) = frame.dimensions();
+        self.finder.find(
+            frame.as_raw(),
+            w as usize,
+            h as usize,
+            &self.params.candidates,
+            &mut self.candidates,
+        );
+    }
+
     /// Finds the marker in `frame` near where it was in `previous` (a detection in the previous
     /// frame of the same size), or `None`. Searches only the region of interest described by
     /// [`TrackParams`]: the previous quadrilateral's bounding box expanded by `roi_expansion`
@@ -731,14 +842,32 @@ impl MarkerDetector {
     /// same frame (as [`crate::LandingVisionSystem::process`] does). Deterministic; never
     /// panics, whatever `previous` holds.
     pub fn track(&mut self, frame: &GrayImage, previous: &Detection) -> Option<Detection> {
+        let corners = previous
+            .corners_px
+            .map(|c| [f64::from(c[0]), f64::from(c[1])]);
+        let tp = &self.params.tracking;
+        let (expansion, window) = (tp.roi_expansion, tp.template_window);
+        self.search_near(frame, corners, expansion, window, Search::Tracking)
+    }
+
+    /// Searches the region around `corners` (where the marker is expected, frame pixels): the
+    /// quadrilateral's bounding box expanded by `expansion` (or by `min_margin_px` plus ORB's
+    /// border if that is more), clipped to the frame and resampled as [`TrackParams`]
+    /// describes, with the ORB of `purpose`, against the straight template views of the sides
+    /// in `window` x the expected side, then every view of them.
+    fn search_near(
+        &mut self,
+        frame: &GrayImage,
+        corners: [Point; 4],
+        expansion: f64,
+        window: [f64; 2],
+        purpose: Search,
+    ) -> Option<Detection> {
         let (w, h) = frame.dimensions();
         if !self.accepts(w, h) {
             return None;
         }
         let tp = &self.params.tracking;
-        let corners = previous
-            .corners_px
-            .map(|c| [f64::from(c[0]), f64::from(c[1])]);
         if !corners.iter().flatten().all(|v| v.is_finite()) {
             return None;
         }
@@ -752,9 +881,16 @@ impl MarkerDetector {
         if side_px.is_nan() || side_px < self.params.min_side_px {
             return None;
         }
-        // Searched pixels per frame pixel.
-        let scale = if side_px < tp.upscale_below_px {
-            2.0
+        // Searched pixels per frame pixel: doubled (at most `max_upscale` times in all) while the
+        // marker is narrower than `upscale_below_px`, or down to `working_side_px`.
+        let mut doublings = 0u32;
+        while side_px * f64::from(1u32 << doublings) < tp.upscale_below_px
+            && (1u32 << (doublings + 1)) <= tp.max_upscale.max(1)
+        {
+            doublings += 1;
+        }
+        let scale = if doublings > 0 {
+            f64::from(1u32 << doublings)
         } else if side_px > tp.working_side_px {
             tp.working_side_px / side_px
         } else {
@@ -774,7 +910,11 @@ impl MarkerDetector {
         );
         // ORB keeps no keypoint within its border of the searched image: an upper bound of it
         // (the rotated 31 px pattern reaches patch / 2 x sqrt 2), in frame pixels.
-        let orb = self.track_orb.params();
+        let roi_orb = match purpose {
+            Search::Tracking => &mut self.track_orb,
+            Search::Candidate => &mut self.candidate_orb,
+        };
+        let orb = roi_orb.params().clone();
         let border_px = (orb.edge_threshold_px as f64)
             .max((orb.patch_size_px as f64 / 2.0 * std::f64::consts::SQRT_2).ceil())
             / scale;
@@ -782,7 +922,7 @@ impl MarkerDetector {
         let margin = tp.min_margin_px.max(0.0) + border_px;
         let span = |lo: f64, hi: f64, n: u32| {
             let (c, half) = ((lo + hi) / 2.0, (hi - lo) / 2.0);
-            let half = (half * tp.roi_expansion).max(half + margin);
+            let half = (half * expansion).max(half + margin);
             // Pixel i covers [i - 0.5, i + 0.5).
             let first = (c - half + 0.5).floor().clamp(0.0, f64::from(n)) as usize;
             let end = (c + half + 0.5).ceil().clamp(0.0, f64::from(n)) as usize;
@@ -799,8 +939,8 @@ impl MarkerDetector {
             width,
             height,
         };
-        let (out_w, out_h) = if scale == 2.0 {
-            (2 * width, 2 * height)
+        let (out_w, out_h) = if doublings > 0 {
+            (width << doublings, height << doublings)
         } else if scale == 1.0 {
             (width, height)
         } else {
@@ -808,15 +948,22 @@ impl MarkerDetector {
             (n(width), n(height))
         };
         let src = frame.as_raw();
-        if scale == 2.0 {
+        if doublings > 0 {
             resample::crop(src, w as usize, region, &mut self.crop);
-            resample::upscale_2x(
-                &self.crop,
-                width,
-                height,
-                &mut self.resampled,
-                &mut self.upscale_rows,
-            );
+            let (mut cw, mut ch) = (width, height);
+            for i in 0..doublings {
+                if i > 0 {
+                    std::mem::swap(&mut self.crop, &mut self.resampled);
+                }
+                resample::upscale_2x(
+                    &self.crop,
+                    cw,
+                    ch,
+                    &mut self.resampled,
+                    &mut self.upscale_rows,
+                );
+                (cw, ch) = (2 * cw, 2 * ch);
+            }
         } else if scale == 1.0 {
             resample::crop(src, w as usize, region, &mut self.resampled);
         } else {
@@ -840,18 +987,18 @@ impl MarkerDetector {
         // some level of the tracking ORB's pyramid.
         let expected_px = side_px * 2.0 / (map.rx + map.ry);
         let coarsest = f64::from(orb.scale_factor).powi(orb.n_levels as i32 - 1);
-        let (lo_px, hi_px) = (
-            expected_px / coarsest * tp.template_window[0],
-            expected_px * tp.template_window[1],
-        );
+        let (lo_px, hi_px) = (expected_px / coarsest * window[0], expected_px * window[1]);
         let sizes = self.template.straight.sizes_between(lo_px, hi_px);
         let roi = GrayImage::from_raw(
             u32::try_from(out_w).ok()?,
             u32::try_from(out_h).ok()?,
             std::mem::take(&mut self.resampled),
         )?;
-        self.track_orb
-            .detect_and_compute(&roi, &mut self.keypoints, &mut self.descriptors);
+        let roi_orb = match purpose {
+            Search::Tracking => &mut self.track_orb,
+            Search::Candidate => &mut self.candidate_orb,
+        };
+        roi_orb.detect_and_compute(&roi, &mut self.keypoints, &mut self.descriptors);
         let roi_size = roi.dimensions();
         self.resampled = roi.into_raw();
         let mut found = self.locate(Views::Straight, sizes, map, roi_size, w, h);
@@ -1094,35 +1241,82 @@ mod tests {
         assert!(center_error_px(det.detect(&frame(&mut rng, Some(&p))).as_ref(), &p) <= 3.0);
     }
 
+    /// The full-frame search alone (no candidate regions), with or without the upscaled retry.
+    fn full_frame_detector(retry_upscaled_max_pixels: u64) -> MarkerDetector {
+        let params = DetectorParams {
+            candidates: CandidateParams {
+                max_candidates: 0,
+                ..CandidateParams::default()
+            },
+            full_frame_search: true,
+            retry_upscaled_max_pixels,
+            ..DetectorParams::default()
+        };
+        MarkerDetector::new(template().clone(), params)
+    }
+
     #[test]
-    fn finds_a_far_25_px_marker_through_the_upscaled_retry() {
+    fn finds_a_far_25_px_marker_in_a_candidate_region_and_through_the_upscaled_retry() {
         let mut rng = ChaCha8Rng::seed_from_u64(15);
-        let mut det = detector();
-        let mut found = 0;
+        let mut by_candidates = detector();
+        let mut full_frame = full_frame_detector(320 * 240);
+        let (mut found, mut found_full) = (0, 0);
         for _ in 0..6 {
             let (yaw, tilt) = (rng.random_range(0.0..360.0), rng.random_range(0.0..10.0));
             let p = pose(&mut rng, 25.0, yaw, tilt);
-            let d = det.detect(&frame(&mut rng, Some(&p)));
-            if let Some(d) = &d {
-                assert!(center_error_px(Some(d), &p) <= 3.0, "{d:?}");
-                assert!(
-                    d.bbox_px[2] <= (FRAME_W - 1) as f32 && d.bbox_px[3] <= (FRAME_H - 1) as f32
-                );
-                found += 1;
+            let f = frame(&mut rng, Some(&p));
+            for (det, count) in [
+                (&mut by_candidates, &mut found),
+                (&mut full_frame, &mut found_full),
+            ] {
+                if let Some(d) = det.detect(&f) {
+                    assert!(center_error_px(Some(&d), &p) <= 3.0, "{d:?}");
+                    assert!(
+                        d.bbox_px[2] <= (FRAME_W - 1) as f32
+                            && d.bbox_px[3] <= (FRAME_H - 1) as f32
+                    );
+                    *count += 1;
+                }
             }
         }
-        assert!(found >= 4, "found {found} of 6");
-        let no_retry = DetectorParams {
-            retry_upscaled_max_pixels: 0,
-            ..DetectorParams::default()
-        };
-        let mut native = MarkerDetector::new(template().clone(), no_retry);
-        let p = pose(&mut rng, 25.0, 10.0, 0.0);
-        assert_eq!(
-            native.detect(&frame(&mut rng, Some(&p))),
-            None,
-            "too small for one pass"
+        assert!(found >= 5, "found {found} of 6 in candidate regions");
+        assert!(
+            found_full >= 4,
+            "found {found_full} of 6 in the whole frame"
         );
+        let p = pose(&mut rng, 25.0, 10.0, 0.0);
+        let f = frame(&mut rng, Some(&p));
+        assert_eq!(
+            full_frame_detector(0).detect(&f),
+            None,
+            "too small for one full-frame pass"
+        );
+        assert!(center_error_px(detector().detect(&f).as_ref(), &p) <= 3.0);
+    }
+
+    #[test]
+    fn without_candidates_or_full_frame_search_nothing_is_searched() {
+        let mut rng = ChaCha8Rng::seed_from_u64(16);
+        let p = pose(&mut rng, 80.0, 30.0, 5.0);
+        let f = frame(&mut rng, Some(&p));
+        let mut none = MarkerDetector::new(
+            template().clone(),
+            DetectorParams {
+                candidates: CandidateParams {
+                    max_candidates: 0,
+                    ..CandidateParams::default()
+                },
+                ..DetectorParams::default()
+            },
+        );
+        assert_eq!(none.detect(&f), None);
+        assert!(none.candidates(&f).is_empty());
+        let mut det = detector();
+        let candidates = det.candidates(&f).to_vec();
+        assert!(!candidates.is_empty() && candidates.len() <= 3);
+        assert!(candidates.windows(2).all(|c| c[0].score >= c[1].score));
+        assert!(det.candidates(&GrayImage::new(0, 0)).is_empty());
+        assert!(center_error_px(det.detect(&f).as_ref(), &p) <= 3.0);
     }
 
     #[test]

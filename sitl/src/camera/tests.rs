@@ -57,14 +57,14 @@ fn defaults_are_documented_values_and_validate() {
     let p = CameraParams::default();
     assert_eq!(
         (p.width_px, p.height_px, p.fov_deg, p.rate_hz),
-        (320, 240, 120.0, 30.0)
+        (640, 480, 120.0, 30.0)
     );
     assert_eq!(
         (p.noise_std, p.blur_radius_px, p.exposure_gain),
         (0.0, 0, 1.0)
     );
     assert!(p.validate().is_ok());
-    assert!((p.focal_length_px() - 160.0 / 3f64.sqrt()).abs() < 1e-9);
+    assert!((p.focal_length_px() - 320.0 / 3f64.sqrt()).abs() < 1e-9);
     let bad = [
         CameraParams { width_px: 0, ..p },
         CameraParams {
@@ -109,10 +109,10 @@ fn defaults_are_documented_values_and_validate() {
 
 #[test]
 fn params_load_from_toml_with_defaults() {
-    let p: CameraParams = toml::from_str("width_px = 640\nnoise_std = 2.5").expect("valid TOML");
-    assert_eq!(p.width_px, 640);
+    let p: CameraParams = toml::from_str("width_px = 320\nnoise_std = 2.5").expect("valid TOML");
+    assert_eq!(p.width_px, 320);
     assert_eq!(p.noise_std, 2.5);
-    assert_eq!(p.height_px, 240);
+    assert_eq!(p.height_px, 480);
     assert!(toml::from_str::<CameraParams>("colour = true").is_err());
 }
 
