@@ -191,10 +191,19 @@ impl PidController {
 mod tests {
     use super::*;
 
+    /// The pixel coordinates below are for this 320x240 camera, whatever sitl's default is.
+    fn camera() -> CameraParams {
+        CameraParams {
+            width_px: 320,
+            height_px: 240,
+            ..CameraParams::default()
+        }
+    }
+
     fn controller() -> PidController {
         PidController::new(
             PidParams::default(),
-            CameraParams::default(),
+            camera(),
             [2.0, 2.0, 1.0],
             0.1,
         )
@@ -233,7 +242,7 @@ mod tests {
             (right - Vector2::new(0.0, 2.0 * 3f64.sqrt())).norm() < 1e-9,
             "{right}"
         );
-        let f = CameraParams::default().focal_length_px() as f32;
+        let f = camera().focal_length_px() as f32;
         let ahead = pid
             .offset_ned_m([159.5, 119.5 - f], &level, 2.0)
             .expect("below");
