@@ -1,0 +1,314 @@
+//! What the training loop needs of a learner, for either algorithm: the choice (`Algo`), the
+//! update schedule shared by both (the paper's "10 iterations of 5 updates each time the UAV
+//! lands", mini-batches from the replay buffer), and `Learner`, an enum over TD3 and SAC.
+
+use crate::replay::ReplayBuffer;
+use crate::sac::{Sac, SacConfig};
+use crate::td3::{Td3, Td3Config};
+use candle_core::Device;
+use candle_nn::{Linear, VarMap};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// The learning algorithm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Algo {
+    /// Twin delayed DDPG (paper 2.1).
+    Td3,
+    /// Soft actor-critic, the paper's other baseline.
+    Sac,
+}
+
+impl Algo {
+    /// The lower-case name (`td3`, `sac`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Td3 => "td3",
+            Algo::Sac => "sac",
+        }
+    }
+}
+
+/// When and how much the learner trains, and its replay buffer. `Default` is the paper's
+/// (section 4): mini-batches of 16, 10 iterations of 5 updates whenever an episode ends (the UAV
+/// landed or failed), a 32,768-transition buffer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(deny_unknown_fields, default)]
+pub struct Schedule {
+    /// Mini-batch size N (paper 4: 16).
+    #[arg(long, default_value_t = 16)]
+    pub batch_size: usize,
+    /// Replay buffer capacity in transitions (paper 4: 32,768).
+    #[arg(long, default_value_t = 32_768)]
+    pub replay_capacity: usize,
+    /// Training iterations at the end of every episode (paper 4: 10).
+    #[arg(long, default_value_t = 10)]
+    pub iterations_per_episode: usize,
+    /// Gradient updates per iteration (paper 4.1: 5).
+    #[arg(long, default_value_t = 5)]
+    pub updates_per_iteration: usize,
+    /// Further updates at the episode's end per environment step it took (paper: 0; a tuned
+    /// preset trains in proportion to the data collected).
+    #[arg(long, default_value_t = 0.0)]
+    pub updates_per_step: f64,
+    /// Environment steps at the start of a trial with uniformly random actions instead of the
+    /// policy's (paper: none given; 0).
+    #[arg(long, default_value_t = 0)]
+    pub random_steps: usize,
+}
+
+impl Default for Schedule {
+    fn default() -> Self {
+        Self {
+            batch_size: 16,
+            replay_capacity: 32_768,
+            iterations_per_episode: 10,
+            updates_per_iteration: 5,
+            updates_per_step: 0.0,
+            random_steps: 0,
+        }
+    }
+}
+
+impl Schedule {
+    /// Gradient updates to run after an episode of `episode_steps` steps.
+    pub fn updates_after_episode(&self, episode_steps: usize) -> usize {
+        self.iterations_per_episode * self.updates_per_iteration
+            + (self.updates_per_step * episode_steps as f64).round() as usize
+    }
+}
+
+/// Mean losses over a burst of updates.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BurstLosses {
+    /// Updates run.
+    pub updates: usize,
+    /// Mean critic loss (NaN without updates).
+    pub critic: f32,
+    /// Mean actor loss over the updates that moved the actor (NaN without one).
+    pub actor: f32,
+}
+
+/// A TD3 or SAC learner, behind the few calls the training loop makes.
+pub enum Learner {
+    /// TD3.
+    Td3(Td3),
+    /// SAC.
+    Sac(Sac),
+}
+
+impl Learner {
+    /// A TD3 learner.
+    pub fn td3(
+        config: Td3Config,
+        n_obs: usize,
+        n_act: usize,
+        seed: u64,
+    ) -> candle_core::Result<Self> {
+        Ok(Self::Td3(Td3::new(config, n_obs, n_act, seed)?))
+    }
+
+    /// A SAC learner.
+    pub fn sac(
+        config: SacConfig,
+        n_obs: usize,
+        n_act: usize,
+        seed: u64,
+    ) -> candle_core::Result<Self> {
+        Ok(Self::Sac(Sac::new(config, n_obs, n_act, seed)?))
+    }
+
+    /// The action in [-1, 1]^n for one observation; exploring (noise, sampling) or not.
+    pub fn act(&mut self, obs: &[f32], explore: bool) -> candle_core::Result<Vec<f32>> {
+        match self {
+            Learner::Td3(l) => l.act(obs, explore),
+            Learner::Sac(l) => l.act(obs, explore),
+        }
+    }
+
+    /// `updates` updates on mini-batches of `batch_size` drawn from `replay` with `rng`.
+    pub fn train(
+        &mut self,
+        replay: &ReplayBuffer,
+        batch_size: usize,
+        updates: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<BurstLosses> {
+        let device = Device::Cpu;
+        let (mut critic, mut actor, mut n, mut n_actor) = (0f64, 0f64, 0usize, 0usize);
+        for _ in 0..updates {
+            let Some(batch) = replay.sample(batch_size, rng, &device)? else {
+                break;
+            };
+            let (c, a) = match self {
+                Learner::Td3(l) => {
+                    let losses = l.update(&batch)?;
+                    (losses.critic, losses.actor)
+                }
+                Learner::Sac(l) => {
+                    let losses = l.update(&batch)?;
+                    (losses.critic, losses.actor)
+                }
+            };
+            critic += c as f64;
+            n += 1;
+            if let Some(a) = a {
+                actor += a as f64;
+                n_actor += 1;
+            }
+        }
+        let mean = |sum: f64, k: usize| {
+            if k == 0 {
+                f32::NAN
+            } else {
+                (sum / k as f64) as f32
+            }
+        };
+        Ok(BurstLosses {
+            updates: n,
+            critic: mean(critic, n),
+            actor: mean(actor, n_actor),
+        })
+    }
+
+    /// The deployed policy's layers in order; ReLU between them and tanh after the last.
+    pub fn policy_layers(&self) -> Vec<&Linear> {
+        match self {
+            Learner::Td3(l) => l.actor().layers().iter().collect(),
+            Learner::Sac(l) => l.deployed_layers(),
+        }
+    }
+
+    /// Every parameter, for a checkpoint.
+    pub fn varmap(&self) -> &VarMap {
+        match self {
+            Learner::Td3(l) => l.varmap(),
+            Learner::Sac(l) => l.varmap(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! A toy problem: a 1-D point at x in [-1, 1] moves by 0.2 a per step and is paid -|x|; the
+    //! best policy drives it to 0. Learning must raise the deterministic return, seeded.
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    const STEPS: usize = 15;
+
+    fn toy_step(x: f32, a: f32) -> (f32, f32) {
+        let next = (x + 0.2 * a).clamp(-1.0, 1.0);
+        (next, -next.abs())
+    }
+
+    /// Mean deterministic return from fixed starts.
+    fn evaluate(learner: &mut Learner) -> f32 {
+        let starts = [-0.9f32, -0.5, -0.2, 0.3, 0.7, 1.0];
+        let mut total = 0.0;
+        for &x0 in &starts {
+            let mut x = x0;
+            for _ in 0..STEPS {
+                let a = learner.act(&[x], false).unwrap()[0];
+                let (next, r) = toy_step(x, a);
+                total += r;
+                x = next;
+            }
+        }
+        total / starts.len() as f32
+    }
+
+    /// Trains for `episodes` toy episodes; returns the deterministic return before and after and
+    /// the final policy's actions at a few points (for determinism checks).
+    fn run(mut learner: Learner, episodes: usize, seed: u64) -> (f32, f32, Vec<f32>) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut replay = ReplayBuffer::new(10_000, 1, 1);
+        let before = evaluate(&mut learner);
+        for _ in 0..episodes {
+            let mut x: f32 = rng.random_range(-1.0..1.0);
+            for _ in 0..STEPS {
+                let a = learner.act(&[x], true).unwrap()[0];
+                let (next, r) = toy_step(x, a);
+                replay.push(&[x], &[a], r, &[next], false);
+                x = next;
+            }
+            learner.train(&replay, 64, 30, &mut rng).unwrap();
+        }
+        let after = evaluate(&mut learner);
+        let probe = [-0.8f32, 0.0, 0.8]
+            .iter()
+            .map(|&x| learner.act(&[x], false).unwrap()[0])
+            .collect();
+        (before, after, probe)
+    }
+
+    fn td3() -> Learner {
+        let config = Td3Config {
+            actor_lr: 1e-3,
+            hidden: vec![32, 32],
+            ..Td3Config::default()
+        };
+        Learner::td3(config, 1, 1, 3).unwrap()
+    }
+
+    fn sac() -> Learner {
+        let config = SacConfig {
+            actor_lr: 1e-3,
+            hidden: vec![32, 32],
+            initial_alpha: 0.1,
+            ..SacConfig::default()
+        };
+        Learner::sac(config, 1, 1, 3).unwrap()
+    }
+
+    #[test]
+    fn td3_learns_the_toy_problem() {
+        let (before, after, probe) = run(td3(), 40, 1);
+        // Optimal is about -0.9 (the mean start distance shrinking 0.2 a step); sitting still ~ -8.
+        assert!(
+            after > -2.0 && after > before + 1.0,
+            "before {before}, after {after}"
+        );
+        assert!(
+            probe[0] > 0.5 && probe[2] < -0.5,
+            "moves towards 0: {probe:?}"
+        );
+    }
+
+    #[test]
+    fn sac_learns_the_toy_problem() {
+        let (before, after, probe) = run(sac(), 40, 1);
+        assert!(
+            after > -2.0 && after > before + 1.0,
+            "before {before}, after {after}"
+        );
+        assert!(
+            probe[0] > 0.5 && probe[2] < -0.5,
+            "moves towards 0: {probe:?}"
+        );
+    }
+
+    #[test]
+    fn same_seed_same_run_bit_for_bit() {
+        for make in [td3 as fn() -> Learner, sac] {
+            let a = run(make(), 3, 9);
+            let b = run(make(), 3, 9);
+            assert_eq!(a.2, b.2);
+            assert_eq!(a.1.to_bits(), b.1.to_bits());
+            let c = run(make(), 3, 10);
+            assert_ne!(a.2, c.2, "another seed draws other batches");
+        }
+    }
+
+    #[test]
+    fn schedule_counts_the_papers_updates() {
+        let paper = Schedule::default();
+        assert_eq!(paper.updates_after_episode(300), 50);
+        let more = Schedule {
+            updates_per_step: 0.5,
+            ..paper
+        };
+        assert_eq!(more.updates_after_episode(300), 200);
+    }
+}

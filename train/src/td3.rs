@@ -1,0 +1,233 @@
+//! TD3 (Fujimoto et al. 2018; paper section 2.1, eqs. 1-4), cleanrl's `td3_continuous_action.py`
+//! read top to bottom: a deterministic actor pi_phi (ReLU hidden layers, tanh output in [-1, 1]),
+//! twin critics Q_theta1, Q_theta2 and a target copy of each network.
+//!
+//! One `update` on a mini-batch:
+//! - eq. 1: y = r + gamma (1 - done) min_i Q'_i(s', clip(pi'(s') + clip(eps, -c, c), -1, 1)),
+//!   eps ~ N(0, policy_noise^2) (target policy smoothing);
+//! - eq. 2: both critics minimise the mean of (y - Q_i(s, a))^2;
+//! - eq. 3, every `policy_delay` updates: the actor ascends Q_1(s, pi(s)) (minimises its negative
+//!   mean), then eq. 4 moves every target towards its network by `tau`.
+//!
+//! Exploration adds N(0, exploration_noise^2) to the actor's output, clipped to [-1, 1].
+
+use crate::nets::{adam, first_row, row, Hidden, Net};
+use crate::replay::Batch;
+use candle_core::{Device, Tensor};
+use candle_nn::{AdamW, Optimizer, VarMap};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+/// TD3's hyperparameters. `Default` is the paper's `paper` preset (section 4) where the paper
+/// gives a value and Fujimoto et al.'s / cleanrl's otherwise.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(deny_unknown_fields, default)]
+pub struct Td3Config {
+    /// Actor learning rate, Adam (paper 4: 1e-4).
+    #[arg(long, default_value_t = 1e-4)]
+    pub actor_lr: f64,
+    /// Critic learning rate, Adam (paper 4: 1e-3).
+    #[arg(long, default_value_t = 1e-3)]
+    pub critic_lr: f64,
+    /// Discount factor gamma (paper 4: 0.99).
+    #[arg(long, default_value_t = 0.99)]
+    pub gamma: f64,
+    /// Soft target update rate tau, eq. 4 (paper 4: 0.005).
+    #[arg(long, default_value_t = 0.005)]
+    pub tau: f64,
+    /// Hidden layer widths of the actor and of each critic (the paper gives none; cleanrl: 256,256).
+    #[arg(long, value_delimiter = ',', default_values_t = vec![256usize, 256])]
+    pub hidden: Vec<usize>,
+    /// Critic updates per actor and target update (Fujimoto: 2; paper 2.1: "updated two times").
+    #[arg(long, default_value_t = 2)]
+    pub policy_delay: usize,
+    /// Std of the target policy smoothing noise eps in eq. 1, in action units (Fujimoto: 0.2).
+    #[arg(long, default_value_t = 0.2)]
+    pub policy_noise: f64,
+    /// Clip c of the smoothing noise (Fujimoto: 0.5).
+    #[arg(long, default_value_t = 0.5)]
+    pub noise_clip: f64,
+    /// Std of the Gaussian exploration noise added to the actor's output (Fujimoto: 0.1).
+    #[arg(long, default_value_t = 0.1)]
+    pub exploration_noise: f64,
+}
+
+impl Default for Td3Config {
+    fn default() -> Self {
+        Self {
+            actor_lr: 1e-4,
+            critic_lr: 1e-3,
+            gamma: 0.99,
+            tau: 0.005,
+            hidden: vec![256, 256],
+            policy_delay: 2,
+            policy_noise: 0.2,
+            noise_clip: 0.5,
+            exploration_noise: 0.1,
+        }
+    }
+}
+
+/// Losses of one update (the actor's only when it was updated).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Td3Losses {
+    /// Sum of both critics' mean squared TD errors (eq. 2).
+    pub critic: f32,
+    /// -mean Q_1(s, pi(s)) (eq. 3), on delayed updates.
+    pub actor: Option<f32>,
+}
+
+/// A TD3 learner: the networks, their targets, the optimisers and its own random stream.
+pub struct Td3 {
+    config: Td3Config,
+    n_act: usize,
+    device: Device,
+    varmap: VarMap,
+    actor: Net,
+    actor_target: Net,
+    critic1: Net,
+    critic2: Net,
+    critic1_target: Net,
+    critic2_target: Net,
+    actor_opt: AdamW,
+    critic_opt: AdamW,
+    rng: ChaCha8Rng,
+    updates: usize,
+}
+
+/// Q(s, a) for a batch: the critic sees [s, a] concatenated.
+fn q(critic: &Net, obs: &Tensor, act: &Tensor) -> candle_core::Result<Tensor> {
+    critic.forward(&Tensor::cat(&[obs, act], 1)?)
+}
+
+impl Td3 {
+    /// A new learner for `n_obs` observations and `n_act` actions, every weight drawn from `seed`.
+    pub fn new(
+        config: Td3Config,
+        n_obs: usize,
+        n_act: usize,
+        seed: u64,
+    ) -> candle_core::Result<Self> {
+        let device = Device::Cpu;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let varmap = VarMap::new();
+        let sizes = |n_in: usize, n_out: usize| {
+            let mut s = vec![n_in];
+            s.extend(&config.hidden);
+            s.push(n_out);
+            s
+        };
+        let mut net = |name: &str, n_in, n_out| {
+            Net::new(
+                &varmap,
+                name,
+                &sizes(n_in, n_out),
+                Hidden::Relu,
+                &mut rng,
+                &device,
+            )
+        };
+        let actor = net("actor", n_obs, n_act)?;
+        let actor_target = net("actor_target", n_obs, n_act)?;
+        let critic1 = net("critic1", n_obs + n_act, 1)?;
+        let critic2 = net("critic2", n_obs + n_act, 1)?;
+        let critic1_target = net("critic1_target", n_obs + n_act, 1)?;
+        let critic2_target = net("critic2_target", n_obs + n_act, 1)?;
+        actor_target.copy_from(&actor)?;
+        critic1_target.copy_from(&critic1)?;
+        critic2_target.copy_from(&critic2)?;
+        let actor_opt = adam(actor.vars(), config.actor_lr)?;
+        let critic_opt = adam([critic1.vars(), critic2.vars()].concat(), config.critic_lr)?;
+        Ok(Self {
+            config,
+            n_act,
+            device,
+            varmap,
+            actor,
+            actor_target,
+            critic1,
+            critic2,
+            critic1_target,
+            critic2_target,
+            actor_opt,
+            critic_opt,
+            rng,
+            updates: 0,
+        })
+    }
+
+    /// The action for one observation: tanh(actor), plus exploration noise when `explore`.
+    pub fn act(&mut self, obs: &[f32], explore: bool) -> candle_core::Result<Vec<f32>> {
+        let mut action = first_row(&self.actor.forward(&row(obs, &self.device)?)?.tanh()?)?;
+        if explore && self.config.exploration_noise > 0.0 {
+            let noise = Normal::new(0.0, self.config.exploration_noise as f32)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+            for a in &mut action {
+                *a = (*a + noise.sample(&mut self.rng)).clamp(-1.0, 1.0);
+            }
+        }
+        Ok(action)
+    }
+
+    /// One TD3 update on `batch` (eqs. 1-4).
+    pub fn update(&mut self, batch: &Batch) -> candle_core::Result<Td3Losses> {
+        let c = &self.config;
+        // Eq. 1: the smoothed target action and the clipped double-Q target.
+        let n = batch.obs.dim(0)?;
+        let noise = Normal::new(0.0, c.policy_noise as f32)
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let eps: Vec<f32> = (0..n * self.n_act)
+            .map(|_| {
+                noise
+                    .sample(&mut self.rng)
+                    .clamp(-c.noise_clip as f32, c.noise_clip as f32)
+            })
+            .collect();
+        let eps = Tensor::from_vec(eps, (n, self.n_act), &self.device)?;
+        let next_act =
+            (self.actor_target.forward(&batch.next_obs)?.tanh()? + eps)?.clamp(-1f32, 1f32)?;
+        let q1_next = q(&self.critic1_target, &batch.next_obs, &next_act)?;
+        let q2_next = q(&self.critic2_target, &batch.next_obs, &next_act)?;
+        let not_done = (1.0 - &batch.done)?;
+        let y = (&batch.reward + ((q1_next.minimum(&q2_next)? * not_done)? * c.gamma)?)?.detach();
+        // Eq. 2: both critics regress onto y.
+        let q1 = q(&self.critic1, &batch.obs, &batch.act)?;
+        let q2 = q(&self.critic2, &batch.obs, &batch.act)?;
+        let critic_loss = ((&q1 - &y)?.sqr()?.mean_all()? + (&q2 - &y)?.sqr()?.mean_all()?)?;
+        self.critic_opt.backward_step(&critic_loss)?;
+        self.updates += 1;
+        let mut losses = Td3Losses {
+            critic: critic_loss.to_scalar::<f32>()?,
+            actor: None,
+        };
+        // Eq. 3 and 4, delayed.
+        if self.updates % self.config.policy_delay.max(1) == 0 {
+            let pi = self.actor.forward(&batch.obs)?.tanh()?;
+            let actor_loss = q(&self.critic1, &batch.obs, &pi)?.mean_all()?.neg()?;
+            self.actor_opt.backward_step(&actor_loss)?;
+            losses.actor = Some(actor_loss.to_scalar::<f32>()?);
+            let tau = self.config.tau;
+            self.actor_target.soft_update_from(&self.actor, tau)?;
+            self.critic1_target.soft_update_from(&self.critic1, tau)?;
+            self.critic2_target.soft_update_from(&self.critic2, tau)?;
+        }
+        Ok(losses)
+    }
+
+    /// The deployed actor: its layers, the last one to be squashed by tanh.
+    pub fn actor(&self) -> &Net {
+        &self.actor
+    }
+
+    /// Every network's parameters (actor, critics, targets), for a safetensors checkpoint.
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    /// The hyperparameters.
+    pub fn config(&self) -> &Td3Config {
+        &self.config
+    }
+}
