@@ -10,5 +10,7 @@ pub mod land_acl;
 pub mod learner;
 pub mod nets;
 pub mod replay;
+pub mod report;
+pub mod run;
 pub mod sac;
 pub mod td3;

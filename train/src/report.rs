@@ -1,0 +1,194 @@
+//! What a training run writes besides the policy: `metrics.csv` (one row per episode), the
+//! learning curve (Figure 9a: mean and spread over trials) and the discriminator's loss
+//! (Figure 9b).
+
+use crate::run::{EpisodeRecord, Phase};
+use std::io::Write;
+use std::path::Path;
+
+/// Why a report file could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    /// File I/O.
+    #[error("cannot write {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+}
+
+/// The CSV header of `metrics.csv`.
+pub const METRICS_HEADER: &str = "trial,episode,phase,task_type,v_ugv_m_s,a_ugv_m_s2,omega_ugv_rad_s,wind_max_m_s,dd_probability,draws,return,success,reason,landing_distance_m,steps,dd_loss,critic_loss,actor_loss,task_type_after,wall_s";
+
+/// One CSV row (no newline).
+pub fn metrics_row(r: &EpisodeRecord, wall_s: f64) -> String {
+    let reason = serde_json::to_value(r.reason)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_string))
+        .unwrap_or_default();
+    format!(
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
+        r.trial,
+        r.episode,
+        r.phase.name(),
+        r.task_type.name(),
+        r.task.v_ugv_m_s,
+        r.task.a_ugv_m_s2,
+        r.task.omega_ugv_rad_s,
+        r.task.wind_max_m_s,
+        r.probability,
+        r.draws,
+        r.episode_return,
+        u8::from(r.success),
+        reason,
+        r.landing_distance_m,
+        r.steps,
+        r.dd_loss,
+        r.critic_loss,
+        r.actor_loss,
+        r.task_type_after.name(),
+        wall_s
+    )
+}
+
+/// Writes `metrics.csv` from (record, wall seconds since the start) pairs.
+pub fn write_metrics(path: &Path, rows: &[(EpisodeRecord, f64)]) -> Result<(), ReportError> {
+    let io = |source| ReportError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let mut file = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
+    writeln!(file, "{METRICS_HEADER}").map_err(io)?;
+    for (r, wall_s) in rows {
+        writeln!(file, "{}", metrics_row(r, *wall_s)).map_err(io)?;
+    }
+    file.flush().map_err(io)
+}
+
+/// Per trial, its training episodes' values of `f`, in episode order.
+fn per_trial(
+    rows: &[(EpisodeRecord, f64)],
+    trials: usize,
+    f: impl Fn(&EpisodeRecord) -> f64,
+) -> Vec<Vec<f64>> {
+    let mut out = vec![Vec::new(); trials];
+    for (r, _) in rows.iter().filter(|(r, _)| r.phase == Phase::Train) {
+        if let Some(v) = out.get_mut(r.trial) {
+            v.push(f(r));
+        }
+    }
+    out
+}
+
+/// The trial whose last fifth of training episodes had the most successes (the lowest index on
+/// a tie): its policy is the one exported.
+pub fn best_trial(rows: &[(EpisodeRecord, f64)], trials: usize) -> usize {
+    let success = per_trial(rows, trials, |r| f64::from(u8::from(r.success)));
+    let tail = |v: &Vec<f64>| v.iter().skip(v.len() - v.len() / 5).sum::<f64>();
+    let mut best = 0;
+    for (i, v) in success.iter().enumerate() {
+        if tail(v) > tail(&success[best]) {
+            best = i;
+        }
+    }
+    best
+}
+
+/// One line: success rate over the last 50 training episodes of every trial, mean return there.
+pub fn summary(rows: &[(EpisodeRecord, f64)]) -> String {
+    let trials = rows.iter().map(|(r, _)| r.trial + 1).max().unwrap_or(0);
+    let per = per_trial(rows, trials, |r| f64::from(u8::from(r.success)));
+    let ret = per_trial(rows, trials, |r| r.episode_return as f64);
+    let (mut s, mut g, mut n) = (0.0, 0.0, 0usize);
+    for (a, b) in per.iter().zip(&ret) {
+        let k = a.len().min(50);
+        s += a[a.len() - k..].iter().sum::<f64>();
+        g += b[b.len() - k..].iter().sum::<f64>();
+        n += k;
+    }
+    let n = n.max(1) as f64;
+    format!(
+        "last 50 training episodes: success {:.1}%, mean return {:.1}",
+        100.0 * s / n,
+        g / n
+    )
+}
+
+/// A trailing moving average over `window` values.
+fn moving_average(v: &[f64], window: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(v.len());
+    let mut sum = 0.0;
+    let mut count = 0usize;
+    for (i, x) in v.iter().enumerate() {
+        if x.is_finite() {
+            sum += x;
+            count += 1;
+        }
+        if i >= window {
+            let old = v[i - window];
+            if old.is_finite() {
+                sum -= old;
+                count -= 1;
+            }
+        }
+        out.push(if count == 0 {
+            f64::NAN
+        } else {
+            sum / count as f64
+        });
+    }
+    out
+}
+
+/// Per episode, the mean over trials and the band mean +- std (trials that reached it).
+fn mean_band(series: &[Vec<f64>]) -> Vec<(f64, f64, f64)> {
+    let n = series.iter().map(Vec::len).max().unwrap_or(0);
+    (0..n)
+        .map(|i| {
+            let xs: Vec<f64> = series
+                .iter()
+                .filter_map(|s| s.get(i).copied())
+                .filter(|x| x.is_finite())
+                .collect();
+            if xs.is_empty() {
+                return (f64::NAN, f64::NAN, f64::NAN);
+            }
+            let m = xs.iter().sum::<f64>() / xs.len() as f64;
+            let sd = (xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / xs.len() as f64).sqrt();
+            (m, m - sd, m + sd)
+        })
+        .collect()
+}
+
+/// Mean and band over trials of a per-episode quantity smoothed over `window` episodes.
+pub fn curve(
+    rows: &[(EpisodeRecord, f64)],
+    trials: usize,
+    window: usize,
+    f: impl Fn(&EpisodeRecord) -> f64,
+) -> Vec<(f64, f64, f64)> {
+    let series: Vec<Vec<f64>> = per_trial(rows, trials, f)
+        .iter()
+        .map(|v| moving_average(v, window))
+        .collect();
+    mean_band(&series)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn moving_average_skips_nan_and_band_spans_trials() {
+        let m = moving_average(&[1.0, f64::NAN, 3.0, 5.0], 2);
+        assert_eq!(m[0], 1.0);
+        assert_eq!(m[1], 1.0);
+        assert_eq!(m[2], 3.0);
+        assert_eq!(m[3], 4.0);
+        let band = mean_band(&[vec![1.0, 2.0], vec![3.0]]);
+        assert_eq!(band[0], (2.0, 1.0, 3.0));
+        assert_eq!(band[1], (2.0, 2.0, 2.0));
+    }
+}

@@ -1,0 +1,97 @@
+//! Smoke runs of every learner on the real environment (camera + LVS + world) with a tiny
+//! budget, and the same seed giving the same trial bit for bit.
+
+use train::learner::Algo;
+use train::run::{Curriculum, EpisodeRecord, Phase, TrainConfig, Trial};
+
+/// Short episodes and few updates, so a debug build runs them in seconds.
+fn tiny(algo: Algo, curriculum: Curriculum) -> TrainConfig {
+    let mut config = TrainConfig::preset("paper", algo, curriculum).unwrap();
+    config.episodes = 2;
+    config.env.max_episode_s = 2.0;
+    config.td3.hidden = vec![16, 16];
+    config.sac.hidden = vec![16, 16];
+    config.schedule.iterations_per_episode = 2;
+    config.schedule.updates_per_iteration = 2;
+    config.land_acl.test_every = 1;
+    config.land_acl.test_episodes = 1;
+    config.land_acl.test_successes = 1;
+    config
+}
+
+fn run(config: &TrainConfig) -> Vec<EpisodeRecord> {
+    let mut trial = Trial::new(config, 0).unwrap();
+    let mut records = Vec::new();
+    while !trial.finished() {
+        records.extend(trial.next_episode().unwrap());
+    }
+    records
+}
+
+fn check(records: &[EpisodeRecord], curriculum: Curriculum) {
+    let train: Vec<_> = records.iter().filter(|r| r.phase == Phase::Train).collect();
+    assert_eq!(train.len(), 2);
+    for r in &train {
+        assert!(r.steps > 0 && r.episode_return.is_finite(), "{r:?}");
+        assert!(r.critic_loss.is_finite(), "the learner trained: {r:?}");
+    }
+    match curriculum {
+        Curriculum::LandAcl => {
+            assert!(train
+                .iter()
+                .all(|r| r.dd_loss.is_finite() && r.probability.is_finite()));
+            // A capability test after each training episode, at the critical difficulty.
+            assert_eq!(records.iter().filter(|r| r.phase == Phase::Test).count(), 2);
+            let test = records.iter().find(|r| r.phase == Phase::Test).unwrap();
+            assert_eq!(test.task, test.task_type.critical());
+        }
+        Curriculum::None => assert!(train.iter().all(|r| r.dd_loss.is_nan())),
+    }
+}
+
+#[test]
+fn td3_with_land_acl_runs_and_repeats_bit_for_bit() {
+    let config = tiny(Algo::Td3, Curriculum::LandAcl);
+    let a = run(&config);
+    check(&a, Curriculum::LandAcl);
+    let b = run(&config);
+    assert_eq!(format!("{a:?}"), format!("{b:?}"));
+    let mut other = config.clone();
+    other.seed = 1;
+    assert_ne!(format!("{a:?}"), format!("{:?}", run(&other)));
+}
+
+#[test]
+fn sac_with_land_acl_runs() {
+    check(
+        &run(&tiny(Algo::Sac, Curriculum::LandAcl)),
+        Curriculum::LandAcl,
+    );
+}
+
+#[test]
+fn td3_and_sac_without_curriculum_run() {
+    check(&run(&tiny(Algo::Td3, Curriculum::None)), Curriculum::None);
+    let sac = tiny(Algo::Sac, Curriculum::None);
+    let a = run(&sac);
+    check(&a, Curriculum::None);
+    assert_eq!(format!("{a:?}"), format!("{:?}", run(&sac)));
+}
+
+#[test]
+fn presets_and_config_checks() {
+    assert!(TrainConfig::preset("nope", Algo::Td3, Curriculum::None).is_err());
+    let fast = TrainConfig::preset("fast", Algo::Td3, Curriculum::LandAcl).unwrap();
+    assert_ne!(
+        fast.schedule,
+        TrainConfig::preset("paper", Algo::Td3, Curriculum::LandAcl)
+            .unwrap()
+            .schedule
+    );
+    let mut bad = fast.clone();
+    bad.land_acl.eta = 0.95;
+    assert!(bad.validate().is_err());
+    let text = toml::to_string(&fast).unwrap();
+    let back: TrainConfig = toml::from_str(&text).unwrap();
+    assert_eq!(back, fast);
+}
