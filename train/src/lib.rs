@@ -9,6 +9,7 @@ pub mod env;
 pub mod land_acl;
 pub mod learner;
 pub mod nets;
+pub mod onnx;
 pub mod replay;
 pub mod report;
 pub mod run;
