@@ -180,6 +180,28 @@ impl Learner {
         }
     }
 
+    /// The deployed policy as an exportable network: ReLU hidden layers, tanh output.
+    pub fn policy_mlp(&self) -> Result<crate::onnx::Mlp, crate::onnx::ExportError> {
+        use crate::onnx::{Activation, Dense};
+        let layers = self.policy_layers();
+        let last = layers.len().saturating_sub(1);
+        let layers = layers
+            .iter()
+            .enumerate()
+            .map(|(i, l)| {
+                Dense::from_candle(
+                    l,
+                    if i == last {
+                        Activation::Tanh
+                    } else {
+                        Activation::Relu
+                    },
+                )
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(crate::onnx::Mlp { layers })
+    }
+
     /// Every parameter, for a checkpoint.
     pub fn varmap(&self) -> &VarMap {
         match self {
@@ -298,6 +320,19 @@ mod tests {
             assert_eq!(a.1.to_bits(), b.1.to_bits());
             let c = run(make(), 3, 10);
             assert_ne!(a.2, c.2, "another seed draws other batches");
+        }
+    }
+
+    #[test]
+    fn exported_policy_is_the_deterministic_actor() {
+        for mut learner in [td3(), sac()] {
+            let mlp = learner.policy_mlp().unwrap();
+            for x in [-0.7f32, 0.1, 0.9] {
+                let want = learner.act(&[x], false).unwrap();
+                let got = mlp.forward(&[x]);
+                assert_eq!(got.len(), 1);
+                assert!((got[0] - want[0]).abs() < 1e-5, "{got:?} vs {want:?}");
+            }
         }
     }
 

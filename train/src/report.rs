@@ -17,6 +17,14 @@ pub enum ReportError {
         /// The cause.
         source: std::io::Error,
     },
+    /// Drawing or encoding a plot.
+    #[error("cannot draw {path}: {message}")]
+    Plot {
+        /// The file.
+        path: String,
+        /// The cause.
+        message: String,
+    },
 }
 
 /// The CSV header of `metrics.csv`.
@@ -174,6 +182,122 @@ pub fn curve(
         .map(|v| moving_average(v, window))
         .collect();
     mean_band(&series)
+}
+
+/// Draws one panel: the mean line and its band, episodes on x.
+fn band_panel(
+    area: &plotters::drawing::DrawingArea<plotters::backend::BitMapBackend, plotters::coord::Shift>,
+    title: &str,
+    y_desc: &str,
+    series: &[(f64, f64, f64)],
+    colour: plotters::style::RGBColor,
+) -> Result<(), String> {
+    use plotters::prelude::*;
+    let e2s = |e: &dyn std::fmt::Display| e.to_string();
+    let points: Vec<(f64, (f64, f64, f64))> = series
+        .iter()
+        .enumerate()
+        .filter(|(_, (m, _, _))| m.is_finite())
+        .map(|(i, &v)| ((i + 1) as f64, v))
+        .collect();
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for (_, (_, l, h)) in &points {
+        lo = lo.min(*l);
+        hi = hi.max(*h);
+    }
+    if !lo.is_finite() {
+        (lo, hi) = (0.0, 1.0);
+    }
+    if hi - lo < 1e-9 {
+        (lo, hi) = (lo - 0.5, hi + 0.5);
+    }
+    let pad = 0.05 * (hi - lo);
+    let x_max = (series.len().max(2)) as f64;
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(1.0..x_max, (lo - pad)..(hi + pad))
+        .map_err(|e| e2s(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("episode")
+        .y_desc(y_desc)
+        .draw()
+        .map_err(|e| e2s(&e))?;
+    let mut outline: Vec<(f64, f64)> = points.iter().map(|(x, (_, _, h))| (*x, *h)).collect();
+    outline.extend(points.iter().rev().map(|(x, (_, l, _))| (*x, *l)));
+    chart
+        .draw_series(std::iter::once(Polygon::new(
+            outline,
+            colour.mix(0.2).filled(),
+        )))
+        .map_err(|e| e2s(&e))?;
+    chart
+        .draw_series(LineSeries::new(
+            points.iter().map(|(x, (m, _, _))| (*x, *m)),
+            colour.stroke_width(2),
+        ))
+        .map_err(|e| e2s(&e))?;
+    Ok(())
+}
+
+fn plot_error(path: &Path, e: crate::plots::PlotError) -> ReportError {
+    ReportError::Plot {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+/// Figure 9a: the return (top) and success rate (bottom) of the training episodes, each
+/// smoothed over 10 episodes per trial, as the mean over trials with a +-1 std band.
+pub fn plot_learning_curve(
+    path: &Path,
+    rows: &[(EpisodeRecord, f64)],
+    trials: usize,
+) -> Result<(), ReportError> {
+    let returns = curve(rows, trials, 10, |r| r.episode_return as f64);
+    let success = curve(rows, trials, 10, |r| 100.0 * f64::from(u8::from(r.success)));
+    crate::plots::save_png(path, |root| {
+        let panels = root.split_evenly((2, 1));
+        let n = format!("{trials} trial{}", if trials == 1 { "" } else { "s" });
+        band_panel(
+            &panels[0],
+            &format!("Episode return (10-episode mean; mean +- std over {n})"),
+            "return",
+            &returns,
+            plotters::style::BLUE,
+        )?;
+        band_panel(
+            &panels[1],
+            &format!("Success rate (10-episode mean; mean +- std over {n})"),
+            "success %",
+            &success,
+            plotters::style::GREEN,
+        )
+    })
+    .map_err(|e| plot_error(path, e))
+}
+
+/// Figure 9b: the difficulty discriminator's loss after every training episode, mean +- std
+/// over trials (flat without a curriculum: no discriminator).
+pub fn plot_dd_loss(
+    path: &Path,
+    rows: &[(EpisodeRecord, f64)],
+    trials: usize,
+) -> Result<(), ReportError> {
+    let loss = curve(rows, trials, 1, |r| r.dd_loss as f64);
+    crate::plots::save_png(path, |root| {
+        band_panel(
+            root,
+            "Difficulty discriminator loss (BCE)",
+            "loss",
+            &loss,
+            plotters::style::RED,
+        )
+    })
+    .map_err(|e| plot_error(path, e))
 }
 
 #[cfg(test)]

@@ -95,3 +95,32 @@ fn presets_and_config_checks() {
     let back: TrainConfig = toml::from_str(&text).unwrap();
     assert_eq!(back, fast);
 }
+
+#[test]
+fn a_trained_policy_exports_and_flies_the_same_through_the_companion_runtime() {
+    let config = tiny(Algo::Td3, Curriculum::None);
+    let mut trial = Trial::new(&config, 0).unwrap();
+    trial.next_episode().unwrap();
+    let dir = std::env::temp_dir().join(format!("train-smoke-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("policy.onnx");
+    let provenance = [("algo".to_string(), "td3".to_string())]
+        .into_iter()
+        .collect();
+    let contract = config.env.contract(provenance);
+    train::onnx::export(&trial.learner().policy_mlp().unwrap(), &contract, &path).unwrap();
+    let policy = companion::policy::Policy::load(&path).unwrap();
+    assert_eq!(policy.contract(), &contract);
+    let mlp = trial.learner().policy_mlp().unwrap();
+    for k in 0..5 {
+        let obs: Vec<f32> = (0..9)
+            .map(|i| ((i * 7 + k * 3) % 10) as f32 / 10.0)
+            .collect();
+        let runtime = policy.act(&obs).unwrap();
+        let candle = mlp.forward(&obs);
+        for (a, b) in runtime.iter().zip(&candle) {
+            assert!((a - b).abs() < 1e-5, "{runtime:?} vs {candle:?}");
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
