@@ -382,7 +382,7 @@ impl LandAcl {
     pub fn test_due(&self, episodes_done: usize) -> bool {
         self.config.test_every > 0
             && episodes_done > 0
-            && episodes_done % self.config.test_every == 0
+            && episodes_done.checked_rem(self.config.test_every) == Some(0)
     }
 
     /// The test task: the current type's critical difficulty.

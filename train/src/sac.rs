@@ -241,7 +241,7 @@ impl Sac {
         self.updates += 1;
         let mut actor = None;
         let every = self.config.policy_frequency.max(1);
-        if self.updates % every == 0 {
+        if self.updates.checked_rem(every) == Some(0) {
             for _ in 0..every {
                 let alpha = self.alpha()? as f64;
                 let (a, log_prob) = self.sample(&batch.obs)?;

@@ -203,7 +203,7 @@ impl Td3 {
             actor: None,
         };
         // Eq. 3 and 4, delayed.
-        if self.updates % self.config.policy_delay.max(1) == 0 {
+        if self.updates.checked_rem(self.config.policy_delay.max(1)) == Some(0) {
             let pi = self.actor.forward(&batch.obs)?.tanh()?;
             let actor_loss = q(&self.critic1, &batch.obs, &pi)?.mean_all()?.neg()?;
             self.actor_opt.backward_step(&actor_loss)?;
