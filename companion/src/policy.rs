@@ -71,7 +71,10 @@ impl Contract {
         let s = self.action_scale_m_s;
         let mut out = vec![
             (keys::LAYOUT, self.layout.name().to_string()),
-            (keys::ACTION_SCALE_M_S, format!("{},{},{}", s[0], s[1], s[2])),
+            (
+                keys::ACTION_SCALE_M_S,
+                format!("{},{},{}", s[0], s[1], s[2]),
+            ),
             (keys::ACTION_FRAME, ACTION_FRAME.to_string()),
             (keys::CONTROL_RATE_HZ, self.control_rate_hz.to_string()),
             (keys::CAMERA_WIDTH_PX, self.camera_width_px.to_string()),
@@ -105,7 +108,10 @@ impl Contract {
             let known: Vec<_> = ObservationLayout::ALL.iter().map(|l| l.name()).collect();
             PolicyError::metadata(
                 keys::LAYOUT,
-                format!("unknown layout {layout_name:?} (known: {})", known.join(", ")),
+                format!(
+                    "unknown layout {layout_name:?} (known: {})",
+                    known.join(", ")
+                ),
             )
         })?;
         let frame = get(keys::ACTION_FRAME)?;
@@ -140,7 +146,10 @@ impl Contract {
             if v.is_finite() && v > 0.0 {
                 Ok(v)
             } else {
-                Err(PolicyError::metadata(key, format!("{v} must be finite and > 0")))
+                Err(PolicyError::metadata(
+                    key,
+                    format!("{v} must be finite and > 0"),
+                ))
             }
         };
         let pixels = |key: &str| -> Result<u32, PolicyError> {
@@ -195,45 +204,45 @@ where
 /// Why a policy cannot be loaded or run. Each message is one line and names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyError {
-    #[error("cannot read policy {}: {source}", path.display())]
+    #[error("cannot read policy {}: {source}", .path.display())]
     Io {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("not an ONNX model: {}: {reason}", path.display())]
+    #[error("not an ONNX model: {}: {reason}", .path.display())]
     NotOnnx { path: PathBuf, reason: String },
     /// A contract key is missing or wrong. `path` is empty when the metadata came from no file.
-    #[error("{}metadata {key}: {reason}", at(path))]
+    #[error("{}metadata {key}: {reason}", at(.path))]
     Metadata {
         path: PathBuf,
         key: String,
         reason: String,
     },
-    #[error("{}: {what}: expected {expected}, found {found}", path.display())]
+    #[error("{}: {what}: expected {expected}, found {found}", .path.display())]
     Shape {
         path: PathBuf,
         what: String,
         expected: String,
         found: String,
     },
-    #[error("{}: tract cannot load the model: {reason}", path.display())]
+    #[error("{}: tract cannot load the model: {reason}", .path.display())]
     Load { path: PathBuf, reason: String },
-    #[error("{}: observation has {found} values, the layout {layout} needs {expected}", path.display())]
+    #[error("{}: observation has {found} values, the layout {layout} needs {expected}", .path.display())]
     ObsLength {
         path: PathBuf,
         layout: &'static str,
         expected: usize,
         found: usize,
     },
-    #[error("{}: observation value {index} ({field}) is not finite", path.display())]
+    #[error("{}: observation value {index} ({field}) is not finite", .path.display())]
     NonFiniteObs {
         path: PathBuf,
         index: usize,
         field: &'static str,
     },
-    #[error("{}: running the model failed: {reason}", path.display())]
+    #[error("{}: running the model failed: {reason}", .path.display())]
     Run { path: PathBuf, reason: String },
-    #[error("{}: non-finite action {action:?}", path.display())]
+    #[error("{}: non-finite action {action:?}", .path.display())]
     NonFinite { path: PathBuf, action: [f32; 3] },
 }
 
@@ -291,7 +300,11 @@ impl Policy {
         let proto = onnx
             .proto_model_for_read(&mut bytes.as_slice())
             .map_err(|e| not_onnx(format!("{e:#}")))?;
-        let graph = match (&proto.graph, proto.ir_version, proto.opset_import.is_empty()) {
+        let graph = match (
+            &proto.graph,
+            proto.ir_version,
+            proto.opset_import.is_empty(),
+        ) {
             (Some(graph), 1.., false) => graph,
             _ => return Err(not_onnx("no graph, IR version or opset".into())),
         };
@@ -562,7 +575,11 @@ mod tests {
             let changed: Vec<_> = meta
                 .iter()
                 .map(|(k, v)| {
-                    let v = if k == key { value.to_string() } else { v.clone() };
+                    let v = if k == key {
+                        value.to_string()
+                    } else {
+                        v.clone()
+                    };
                     (k.clone(), v)
                 })
                 .collect();

@@ -292,17 +292,21 @@ fn act_refuses_a_wrong_observation_and_a_non_finite_action() {
         }
         other => panic!("{other:?}"),
     }
-    // A file whose last bias is NaN: every action is NaN.
-    let nan = edited(&dir, "nan.onnx", ObservationLayout::Lvs9, |m| {
-        let g = m.graph.as_mut().unwrap();
-        let bias = g
-            .initializer
-            .iter_mut()
-            .find(|t| t.name == "layer2.bias")
-            .unwrap();
-        bias.raw_data[..4].copy_from_slice(&f32::NAN.to_le_bytes());
-    });
-    let nan = Policy::load(&nan).unwrap();
+    // A file whose last bias is NaN and whose output is linear: the action is NaN. (Through a
+    // Tanh output tract gives about -1 for NaN, so the runtime also refuses NaN observations.)
+    let linear = Mlp::seeded(&[9, 16, 3], Activation::Relu, Activation::Identity, 2);
+    let bytes = to_onnx_bytes(&linear, &contract(ObservationLayout::Lvs9)).unwrap();
+    let mut model = pb::ModelProto::decode(bytes.as_slice()).unwrap();
+    let g = model.graph.as_mut().unwrap();
+    let bias = g
+        .initializer
+        .iter_mut()
+        .find(|t| t.name == "layer1.bias")
+        .unwrap();
+    bias.raw_data[..4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let nan_path = dir.file("nan.onnx");
+    std::fs::write(&nan_path, model.encode_to_vec()).unwrap();
+    let nan = Policy::load(&nan_path).unwrap();
     match nan.act(&[0.5; 9]) {
         Err(PolicyError::NonFinite { action, .. }) => assert!(action[0].is_nan()),
         other => panic!("{other:?}"),
