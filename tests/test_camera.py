@@ -109,16 +109,16 @@ def test_frames_arrive_at_the_camera_rate_in_simulated_time(start_sitl):
     assert len(set(pixels)) > 30
 
 
-def test_default_frames_are_320x240_and_big_fragments_work(start_sitl):
+def test_default_frames_are_640x480_and_big_fragments_work(start_sitl):
     s = start_sitl(connect=False)
     with receiver(s.instance) as sock:
         frames = receive_frames(sock, sim_s=1.0, at_least=3)
-    assert frames and all((f["width"], f["height"], f["fragments"]) == (320, 240, 55) for f in frames)
-    s = start_sitl("--camera-fragment-bytes", "60000", "--camera-width", "640", "--camera-height", "480",
+    assert frames and all((f["width"], f["height"], f["fragments"]) == (640, 480, 220) for f in frames)
+    s = start_sitl("--camera-fragment-bytes", "60000", "--camera-width", "320", "--camera-height", "240",
                    connect=False)
     with receiver(s.instance) as sock:
         frames = receive_frames(sock, sim_s=1.0, at_least=3)
-    assert frames and all((f["width"], f["height"], f["fragments"]) == (640, 480, 6) for f in frames)
+    assert frames and all((f["width"], f["height"], f["fragments"]) == (320, 240, 2) for f in frames)
 
 
 def test_camera_addr_sends_elsewhere_and_no_camera_sends_nothing(start_sitl):
@@ -128,6 +128,8 @@ def test_camera_addr_sends_elsewhere_and_no_camera_sends_nothing(start_sitl):
     probe.close()
     s = start_sitl("--camera-addr", f"127.0.0.1:{port}", connect=False)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    # A 640x480 frame is 300 kB of datagrams: more than the default receive buffer holds.
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
     sock.bind(("127.0.0.1", port))
     sock.settimeout(0.2)
     with sock, receiver(s.instance) as default:
@@ -183,7 +185,7 @@ def test_bad_camera_arguments_fail_with_one_clear_line(tmp_path):
     a_file.write_text("not a directory")
     for args, expect in [
         (["--save-frames", str(a_file / "frames")], "cannot create the --save-frames directory"),
-        (["--camera-width", "0"], "image size 0x240"),
+        (["--camera-width", "0"], "image size 0x480"),
         (["--camera-fov-deg", "190"], "field of view"),
         (["--camera-addr", "nonsense"], "--camera-addr nonsense"),
         (["--camera-fragment-bytes", "0"], "fragment size 0"),

@@ -1,3 +1,24 @@
-//! Training of the landing policy (TD3, SAC, Land-ACL) on the in-process simulator: issue 4.
+//! Training of the landing policy (TD3, SAC, Land-ACL) on the in-process simulator, and its
+//! evaluation: issue 4.
+//!
+//! - [`env`]: the RL environment over the `sitl` world, its camera and the `lvs` pipeline.
+//! - [`baseline`]: the classical PID controller on the marker's image position.
+//! - [`evaluate`]: seeded trials and the paper's Tables 3 and 4; [`plots`]: its figures.
+//! - [`onnx`]: the actor's ONNX export.
+//! - [`td3`], [`sac`]: the learners, sharing [`replay`], [`nets`] and [`learner`] (the
+//!   update schedule); [`land_acl`]: the curriculum and its difficulty discriminator.
+//! - [`run`]: one training trial; [`report`]: metrics.csv and the training plots.
 
+pub mod baseline;
+pub mod env;
+pub mod evaluate;
+pub mod land_acl;
+pub mod learner;
+pub mod nets;
 pub mod onnx;
+pub mod plots;
+pub mod replay;
+pub mod report;
+pub mod run;
+pub mod sac;
+pub mod td3;
