@@ -165,6 +165,8 @@ class CameraRelay:
 
     def __init__(self, to_port):
         self.rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # A 640x480 frame is ~300 kB of datagrams in one burst (as test_camera.py's receiver).
+        self.rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         self.rx.bind(("127.0.0.1", 0))
         self.rx.settimeout(0.1)
         self.port = self.rx.getsockname()[1]

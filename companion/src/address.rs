@@ -96,8 +96,7 @@ impl MavlinkAddress {
     /// Opens the connection with rust-mavlink's transport, speaking MAVLink 2 and parsing v1
     /// and v2 (PX4 parses both).
     pub fn open(&self) -> Result<Connection, AddressError> {
-        use mavlink::connection::tcp::config::{TcpConfig, TcpMode};
-        use mavlink::connection::udp::config::{UdpConfig, UdpMode};
+        use mavlink::{SerialConfig, TcpConfig, TcpMode, UdpConfig, UdpMode};
         let open_error = |source| AddressError::Open {
             address: self.to_string(),
             source,
@@ -128,12 +127,9 @@ impl MavlinkAddress {
                 )
             }
             Self::Serial { device, baud } => Box::new(
-                mavlink::connection::direct_serial::config::SerialConfig::new(
-                    device.clone(),
-                    *baud,
-                )
-                .connect::<MavMessage>()
-                .map_err(open_error)?,
+                SerialConfig::new(device.clone(), *baud)
+                    .connect::<MavMessage>()
+                    .map_err(open_error)?,
             ),
         };
         connection.set_protocol_version(MavlinkVersion::V2);

@@ -73,6 +73,50 @@ struct UdpShared {
     stop: AtomicBool,
 }
 
+/// The camera socket's receive buffer, bytes: a 640x480 frame is ~300 kB of datagrams sent in
+/// one burst, more than Linux's default buffer (212 kB) holds while the receive thread waits
+/// for a core, so whole frames would drop. 4 MiB is about a dozen frames.
+pub const RECEIVE_BUFFER_BYTES: usize = 4 << 20;
+
+/// Asks for [`RECEIVE_BUFFER_BYTES`] of SO_RCVBUF; the size the kernel granted (Linux reports
+/// twice the usable bytes, capped by net.core.rmem_max).
+fn enlarge_receive_buffer(socket: &UdpSocket) -> std::io::Result<usize> {
+    use std::os::fd::AsRawFd;
+    let fd = socket.as_raw_fd();
+    let wanted = libc::c_int::try_from(RECEIVE_BUFFER_BYTES).unwrap_or(libc::c_int::MAX);
+    let size = std::mem::size_of::<libc::c_int>() as libc::socklen_t;
+    // SAFETY: `fd` is the open socket `socket` owns for the whole call; the option value is a
+    // c_int and `size` is its size.
+    let rc = unsafe {
+        libc::setsockopt(
+            fd,
+            libc::SOL_SOCKET,
+            libc::SO_RCVBUF,
+            (&wanted as *const libc::c_int).cast(),
+            size,
+        )
+    };
+    if rc != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    let mut granted: libc::c_int = 0;
+    let mut len = size;
+    // SAFETY: as above; `granted` and `len` are valid for writes of the sizes given.
+    let rc = unsafe {
+        libc::getsockopt(
+            fd,
+            libc::SOL_SOCKET,
+            libc::SO_RCVBUF,
+            (&mut granted as *mut libc::c_int).cast(),
+            &mut len,
+        )
+    };
+    if rc != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(usize::try_from(granted).unwrap_or(0))
+}
+
 /// The LVSF stream.
 pub struct UdpSource {
     shared: Arc<UdpShared>,
@@ -89,6 +133,14 @@ impl UdpSource {
         socket
             .set_read_timeout(Some(Duration::from_millis(100)))
             .map_err(bind_error)?;
+        let buffer_bytes = enlarge_receive_buffer(&socket).map_err(bind_error)?;
+        if buffer_bytes < RECEIVE_BUFFER_BYTES {
+            tracing::warn!(
+                buffer_bytes,
+                wanted = RECEIVE_BUFFER_BYTES,
+                "camera: the kernel caps the receive buffer (net.core.rmem_max): large frames may drop"
+            );
+        }
         let shared = Arc::new(UdpShared {
             reassembler: Mutex::new(Reassembler::default()),
             completed_at: Mutex::new(None),

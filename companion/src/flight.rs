@@ -589,6 +589,7 @@ impl Flight {
             .context("takeoff")?;
         let reached = self.wait_autopilot(c.takeoff_timeout_s, |t| {
             t.local_position
+                .as_ref()
                 .is_some_and(|p| -p.z >= c.takeoff_alt_m - 0.15)
                 && t.heartbeat.is_some_and(|h| h.mode == Px4Mode::Hold)
         });
@@ -684,7 +685,7 @@ impl Flight {
         inputs: &Inputs,
         started_s: f64,
     ) -> anyhow::Result<Summary> {
-        let c = &self.config;
+        let c = self.config.clone();
         let outcome = serde_json::to_value(stop)?
             .as_str()
             .unwrap_or("stopped")

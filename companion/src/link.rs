@@ -181,7 +181,7 @@ impl Telemetry {
             MavMessage::EXTENDED_SYS_STATE(s) => self.landed_state = Some(s.landed_state),
             MavMessage::LOCAL_POSITION_NED(p) => {
                 self.note_boot_ms(p.time_boot_ms);
-                self.local_position = Some(*p);
+                self.local_position = Some(p.clone());
             }
             MavMessage::DISTANCE_SENSOR(d) => {
                 self.note_boot_ms(d.time_boot_ms);
@@ -189,11 +189,11 @@ impl Telemetry {
             }
             MavMessage::ATTITUDE(a) => {
                 self.note_boot_ms(a.time_boot_ms);
-                self.attitude = Some(*a);
+                self.attitude = Some(a.clone());
             }
             MavMessage::GLOBAL_POSITION_INT(g) => {
                 self.note_boot_ms(g.time_boot_ms);
-                self.global_position = Some(*g);
+                self.global_position = Some(g.clone());
             }
             _ => {}
         }

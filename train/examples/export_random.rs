@@ -11,7 +11,6 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
-use companion::policy::Contract;
 use lvs::layout::ObservationLayout;
 use train::onnx::{export, Activation, Mlp};
 
@@ -34,24 +33,19 @@ struct Args {
 fn run(args: Args) -> anyhow::Result<()> {
     let layout = ObservationLayout::from_name(&args.layout)
         .ok_or_else(|| anyhow::anyhow!("--layout: unknown layout {:?}", args.layout))?;
-    // The simulator's camera and the shipped marker; one action per camera frame.
-    let camera = sitl::camera::CameraParams::default();
-    let contract = Contract {
+    // The training env's contract (its camera, control rate and action scale), so the file
+    // declares what a trained policy of this layout would.
+    let params = train::env::EnvParams {
         layout,
-        action_scale_m_s: [2.0, 2.0, 1.0],
-        control_rate_hz: camera.rate_hz,
-        camera_width_px: camera.width_px,
-        camera_height_px: camera.height_px,
-        camera_fov_deg: camera.fov_deg,
-        marker_side_m: lvs::marker::MARKER_SIDE_M,
-        provenance: BTreeMap::from([
-            ("algo".into(), "random".into()),
-            ("seed".into(), args.seed.to_string()),
-            ("episodes".into(), "0".into()),
-            ("preset".into(), "none".into()),
-            ("command".into(), command_line()),
-        ]),
+        ..train::env::EnvParams::default()
     };
+    let contract = params.contract(BTreeMap::from([
+        ("algo".into(), "random".into()),
+        ("seed".into(), args.seed.to_string()),
+        ("episodes".into(), "0".into()),
+        ("preset".into(), "none".into()),
+        ("command".into(), command_line()),
+    ]));
     let mut widths = vec![layout.n_values()];
     widths.extend(&args.hidden);
     widths.push(3);
