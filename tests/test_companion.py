@@ -25,9 +25,11 @@ from test_policy import assert_one_error_line, export_random
 
 LANDING_POLICY = os.environ.get("LANDING_POLICY", str(ROOT / "models" / "land-acl-td3.onnx"))
 POSCTL = 3 << 16
-# Low enough that the LVS finds the marker from the hover (the UGV waits 1.5 m north of home
-# until the UAV reaches 3.5 m, which these tests never do).
-HOVER_ALT_M = "1.5"
+# The UGV waits 1.5 m north of home, its plate 0.4 m up, until the UAV reaches 3.5 m (which
+# these tests reach only when climbing to reacquire). From 2.5 m the marker is 35 degrees off the
+# nadir, well inside the 640x480 camera's 52 degree vertical half-angle (from 1.5 m it would be
+# 54 degrees: out of view).
+HOVER_ALT_M = "2.5"
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +78,8 @@ class Companion:
         return self.proc.returncode, summary
 
     def stderr(self):
-        self._stderr.flush()
+        if not self._stderr.closed:
+            self._stderr.flush()
         return (self.dir / "stderr.txt").read_text()
 
     def close(self):
