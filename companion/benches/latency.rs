@@ -8,8 +8,9 @@
 //! Each sequence runs `COMPANION_BENCH_ROUNDS` times (default 5, the LVS reset between runs);
 //! a frame's time is the median of its rounds, so that a busy machine disturbs the figures less.
 //!
-//! `cargo bench -p companion --bench latency -- POLICY.onnx` (default models/land-acl-td3.onnx;
-//! `cargo run -p train --example export_random -- /tmp/random.onnx` writes a random one).
+//! `cargo bench --workspace --bench latency --locked -- POLICY.onnx` (default
+//! models/land-acl-td3.onnx; `target/debug/examples/export_random /tmp/random.onnx`, built by
+//! `cargo build --workspace --examples --locked`, writes a random one).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -105,7 +106,7 @@ fn main() {
     let policy = match Policy::load(&policy_path) {
         Ok(p) => p,
         Err(e) => {
-            eprintln!("latency bench: {e} (make one: cargo run -p train --example export_random -- /tmp/random.onnx)");
+            eprintln!("latency bench: {e} (make one: target/debug/examples/export_random /tmp/random.onnx)");
             std::process::exit(1);
         }
     };
@@ -128,9 +129,10 @@ fn main() {
     let mut setpoint = MAVLinkV2MessageRaw::new();
     // per frame, per round, µs: the whole period; scaling + limits + encode; the policy alone
     // (run once more on the period's observation, outside the period's time)
-    let mut total_us = vec![Vec::with_capacity(rounds); N_FRAMES];
-    let mut after_lvs_us = vec![Vec::with_capacity(rounds); N_FRAMES];
-    let mut policy_us = vec![Vec::with_capacity(rounds); N_FRAMES];
+    let mut total_us: Vec<Vec<f64>> = (0..N_FRAMES).map(|_| Vec::with_capacity(rounds)).collect();
+    let mut after_lvs_us: Vec<Vec<f64>> =
+        (0..N_FRAMES).map(|_| Vec::with_capacity(rounds)).collect();
+    let mut policy_us: Vec<Vec<f64>> = (0..N_FRAMES).map(|_| Vec::with_capacity(rounds)).collect();
     let mut detected = 0usize;
     for round in 0..rounds {
         control.reset();

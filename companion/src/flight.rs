@@ -29,7 +29,9 @@ use crate::control::ControlStep;
 use crate::link::{Link, LinkError, Px4Mode, Telemetry, Tlog};
 use crate::offboard::{velocity_setpoint, Offboard};
 use crate::policy::{Contract, Policy};
-use crate::supervisor::{AbortAction, Cadence, Decision, FlightConfig, Inputs, Stop, Supervisor};
+use crate::supervisor::{
+    AbortAction, Cadence, Decision, FlightConfig, Inputs, PolicyOutput, Stop, Supervisor,
+};
 
 /// `companion [fly flags]`: the landing flight.
 #[derive(Debug, Clone, clap::Args)]
@@ -348,8 +350,7 @@ struct Period {
     center_px: Option<[f32; 2]>,
     /// Found by tracking the previous detection (not a full-frame acquisition).
     tracked: bool,
-    /// (velocity NED m/s scaled from the action, raw action); Err: the policy failed.
-    action: Result<([f32; 3], [f32; 3]), ()>,
+    action: PolicyOutput,
     frame: CameraFrame,
     t_s: f64,
 }

@@ -815,7 +815,9 @@ mod tests {
                     continue;
                 };
                 let mut reader = mavlink::MavlinkReader::new(&buf[..n]);
-                while let Ok((h, m)) = reader.read_message::<MavMessage>(mavlink::MavlinkVersion::V2) {
+                while let Ok((h, m)) =
+                    reader.read_message::<MavMessage>(mavlink::MavlinkVersion::V2)
+                {
                     if let MavMessage::COMMAND_LONG(c) = m {
                         assert_eq!((h.system_id, h.component_id), (1, 191));
                         assert_eq!((c.target_system, c.target_component), (1, 1));

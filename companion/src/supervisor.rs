@@ -269,10 +269,13 @@ pub struct Inputs {
     pub distance_m: f32,
     /// Whether a frame was processed this period and found the marker; None: no frame.
     pub detected: Option<bool>,
-    /// The policy's velocity for this period's frame (NED, m/s, already scaled from the action),
-    /// with the raw action; None: no frame this period. An Err is a policy that failed.
-    pub action: Option<Result<([f32; 3], [f32; 3]), ()>>,
+    /// The policy's output for this period's frame; None: no frame this period.
+    pub action: Option<PolicyOutput>,
 }
+
+/// One period's policy output: (the velocity scaled from the action, NED, m/s; the raw action),
+/// or Err when the policy failed.
+pub type PolicyOutput = Result<([f32; 3], [f32; 3]), ()>;
 
 /// The decisions of one OFFBOARD flight.
 #[derive(Debug, Clone)]
