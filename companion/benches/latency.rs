@@ -8,9 +8,9 @@
 //! Each sequence runs `COMPANION_BENCH_ROUNDS` times (default 5, the LVS reset between runs);
 //! a frame's time is the median of its rounds, so that a busy machine disturbs the figures less.
 //!
-//! `cargo bench --workspace --bench latency --locked -- POLICY.onnx` (default
-//! models/land-acl-td3.onnx; `target/debug/examples/export_random /tmp/random.onnx`, built by
-//! `cargo build --workspace --examples --locked`, writes a random one).
+//! `cargo bench --workspace --bench latency --locked -- /ABS/POLICY.onnx` (cargo runs it in
+//! companion/; default: the workspace's models/land-acl-td3.onnx). A random policy:
+//! `target/debug/examples/export_random /tmp/random.onnx`.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -97,7 +97,16 @@ fn main() {
     let policy_path = std::env::args()
         .skip(1)
         .find(|a| !a.starts_with('-'))
-        .map_or_else(|| PathBuf::from("models/land-acl-td3.onnx"), PathBuf::from);
+        .map_or_else(
+            // cargo runs benches in the package's folder: the default is the workspace's file.
+            || {
+                PathBuf::from(concat!(
+                    env!("CARGO_MANIFEST_DIR"),
+                    "/../models/land-acl-td3.onnx"
+                ))
+            },
+            PathBuf::from,
+        );
     let rounds: usize = std::env::var("COMPANION_BENCH_ROUNDS")
         .ok()
         .and_then(|v| v.parse().ok())
