@@ -9,10 +9,11 @@ use std::collections::BTreeMap;
 use std::hint::black_box;
 use std::time::Instant;
 
-use companion::policy::{Contract, Policy};
+use companion::policy::Policy;
 use lvs::layout::ObservationLayout;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use train::env::EnvParams;
 use train::onnx::{export, Activation, Mlp};
 
 const WARM_UP_CALLS: usize = 2_000;
@@ -22,16 +23,11 @@ fn main() {
     let dir = std::env::temp_dir().join(format!("policy-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     let layout = ObservationLayout::Lvs9;
-    let contract = Contract {
+    let contract = EnvParams {
         layout,
-        action_scale_m_s: [2.0, 2.0, 1.0],
-        control_rate_hz: 30.0,
-        camera_width_px: 320,
-        camera_height_px: 240,
-        camera_fov_deg: 120.0,
-        marker_side_m: 0.6,
-        provenance: BTreeMap::new(),
-    };
+        ..EnvParams::default()
+    }
+    .contract(BTreeMap::new());
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let inputs: Vec<Vec<f32>> = (0..1024)
         .map(|_| {

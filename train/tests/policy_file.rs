@@ -13,26 +13,23 @@ use prost::Message;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tract_onnx::pb;
+use train::env::EnvParams;
 use train::onnx::{export, to_onnx_bytes, Activation, Dense, Mlp};
 
+/// The contract training writes (the env's defaults) for `layout`.
 fn contract(layout: ObservationLayout) -> Contract {
-    Contract {
+    EnvParams {
         layout,
-        action_scale_m_s: [2.0, 2.0, 1.0],
-        control_rate_hz: 30.0,
-        camera_width_px: 320,
-        camera_height_px: 240,
-        camera_fov_deg: 120.0,
-        marker_side_m: 0.6,
-        provenance: BTreeMap::from([
-            ("algo".into(), "random".into()),
-            ("seed".into(), "11".into()),
-            (
-                "command".into(),
-                "cargo test -p train --test policy_file".into(),
-            ),
-        ]),
+        ..EnvParams::default()
     }
+    .contract(BTreeMap::from([
+        ("algo".into(), "random".into()),
+        ("seed".into(), "11".into()),
+        (
+            "command".into(),
+            "cargo test -p train --test policy_file".into(),
+        ),
+    ]))
 }
 
 fn actor(n_obs: usize, hidden: usize, seed: u64) -> Mlp {
