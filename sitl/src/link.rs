@@ -1,17 +1,29 @@
 //! A MAVLink link over UDP as PX4 SITL runs it: bind a port, send to a default address until the
 //! first datagram arrives, then lock onto that sender (and still parse datagrams from anyone).
 //! Sends MAVLink 2, parses v1 and v2; frames that fail CRC or decoding are counted and skipped.
-//! Every frame in or out can be appended to a telemetry log (tlog).
+//! Every frame in or out can be appended to a telemetry log (tlog); signed frames are logged
+//! without their signature, as the MAVLink spec asks.
+//!
+//! With a [`Signer`] the link signs every frame it sends and checks every frame it receives
+//! (`crate::signing`). With [`LinkFaults`] it drops datagrams at random (seeded) and delays them
+//! in both directions by a fixed wall-clock latency, as `tc netem` would between PX4 SITL and
+//! its peer.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::fs::File;
 use std::io::{self, BufWriter, Write};
 use std::net::{SocketAddr, UdpSocket};
 use std::path::Path;
+use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::MavMessage;
 use mavlink::MavlinkReader;
 use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader, Message};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::signing::{Signer, Verdict};
 
 /// A decoded frame and who sent it.
 #[derive(Debug, Clone)]
@@ -21,11 +33,11 @@ pub struct Received {
     pub from: SocketAddr,
 }
 
-/// Frames of one datagram, decoded; `malformed` counts bytes that were no valid frame and
-/// frames that failed to decode.
-#[derive(Debug, Default)]
+/// Frames of one datagram, decoded, each with its raw frame; `malformed` counts bytes that were
+/// no valid frame and frames that failed to decode.
+#[derive(Default)]
 pub struct Decoded {
-    pub frames: Vec<(MavHeader, MavMessage, Vec<u8>)>,
+    pub frames: Vec<(MavHeader, MavMessage, MAVLinkMessageRaw)>,
     pub malformed: usize,
 }
 
@@ -40,12 +52,8 @@ pub fn decode_datagram(bytes: &[u8]) -> Decoded {
             component_id: raw.component_id(),
             sequence: raw.sequence(),
         };
-        let bytes = match &raw {
-            MAVLinkMessageRaw::V1(f) => f.raw_bytes().to_vec(),
-            MAVLinkMessageRaw::V2(f) => f.raw_bytes().to_vec(),
-        };
         match MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) {
-            Ok(message) => decoded.frames.push((header, message, bytes)),
+            Ok(message) => decoded.frames.push((header, message, raw)),
             Err(_) => decoded.malformed += 1,
         }
     }
@@ -78,6 +86,52 @@ impl Tlog {
     }
 }
 
+/// Faults a link injects into its own traffic.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinkFaults {
+    /// Each datagram, in or out, is dropped with this probability (0..=1).
+    pub loss_probability: f64,
+    /// Each datagram, in or out, is held this long (wall clock) before it is delivered or sent.
+    pub latency: Duration,
+    /// Seeds the loss draws; the same seed and the same traffic drop the same datagrams.
+    pub seed: u64,
+}
+
+impl Default for LinkFaults {
+    fn default() -> Self {
+        Self {
+            loss_probability: 0.0,
+            latency: Duration::ZERO,
+            seed: 0,
+        }
+    }
+}
+
+/// What a link carried and dropped.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct LinkStats {
+    /// Datagrams received (before loss).
+    pub datagrams_in: u64,
+    /// Datagrams sent or meant to be sent (before loss).
+    pub datagrams_out: u64,
+    /// Received datagrams dropped by `loss_probability`.
+    pub dropped_in: u64,
+    /// Outgoing datagrams dropped by `loss_probability`.
+    pub dropped_out: u64,
+}
+
+impl LinkStats {
+    /// The counts since `earlier`, a snapshot of the same link.
+    pub fn since(&self, earlier: &Self) -> Self {
+        Self {
+            datagrams_in: self.datagrams_in - earlier.datagrams_in,
+            datagrams_out: self.datagrams_out - earlier.datagrams_out,
+            dropped_in: self.dropped_in - earlier.dropped_in,
+            dropped_out: self.dropped_out - earlier.dropped_out,
+        }
+    }
+}
+
 /// One UDP link.
 pub struct Link {
     pub name: &'static str,
@@ -87,6 +141,14 @@ pub struct Link {
     sequence_by_source: HashMap<(u32, u8), u8>,
     buffer: Vec<u8>,
     pub malformed: u64,
+    signer: Option<Signer>,
+    faults: LinkFaults,
+    rng: ChaCha8Rng,
+    /// Received datagrams held back by the latency: (due, bytes, sender).
+    inbound: VecDeque<(Instant, Vec<u8>, SocketAddr)>,
+    /// Datagrams to send once due.
+    outbound: VecDeque<(Instant, Vec<u8>)>,
+    stats: LinkStats,
 }
 
 /// The largest UDP payload.
@@ -109,17 +171,50 @@ impl Link {
             sequence_by_source: HashMap::new(),
             buffer: vec![0; MAX_DATAGRAM],
             malformed: 0,
+            signer: None,
+            faults: LinkFaults::default(),
+            rng: ChaCha8Rng::seed_from_u64(0),
+            inbound: VecDeque::new(),
+            outbound: VecDeque::new(),
+            stats: LinkStats::default(),
         })
     }
 
-    /// Everything that arrived since the last call, decoded. Locks the partner on the first
-    /// datagram. Raw frames go to the tlog.
+    /// Signs what this link sends and checks what it receives.
+    pub fn with_signer(mut self, signer: Signer) -> Self {
+        self.signer = Some(signer);
+        self
+    }
+
+    /// Injects `faults` into this link's traffic.
+    pub fn with_faults(mut self, faults: LinkFaults) -> Self {
+        self.rng = ChaCha8Rng::seed_from_u64(faults.seed);
+        self.faults = faults;
+        self
+    }
+
+    pub fn signer(&self) -> Option<&Signer> {
+        self.signer.as_ref()
+    }
+
+    pub fn stats(&self) -> LinkStats {
+        self.stats
+    }
+
+    fn lost(&mut self) -> bool {
+        self.faults.loss_probability > 0.0
+            && self.rng.random::<f64>() < self.faults.loss_probability
+    }
+
+    /// Everything delivered since the last call (at wall time `now`), decoded, and accepted by
+    /// the signer if there is one. Locks the partner on the first delivered datagram. Accepted
+    /// frames go to the tlog.
     pub fn receive(
         &mut self,
         unix_us: u64,
+        now: Instant,
         mut tlog: Option<&mut Tlog>,
     ) -> io::Result<Vec<Received>> {
-        let mut received = Vec::new();
         loop {
             let (len, from) = match self.socket.recv_from(&mut self.buffer) {
                 Ok(r) => r,
@@ -128,15 +223,42 @@ impl Link {
                 Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => continue,
                 Err(e) => return Err(e),
             };
+            self.stats.datagrams_in += 1;
+            if self.lost() {
+                self.stats.dropped_in += 1;
+                continue;
+            }
+            let due = now + self.faults.latency;
+            self.inbound
+                .push_back((due, self.buffer[..len].to_vec(), from));
+        }
+        let mut received = Vec::new();
+        while self.inbound.front().is_some_and(|(due, _, _)| *due <= now) {
+            let Some((_, datagram, from)) = self.inbound.pop_front() else {
+                break;
+            };
             if self.partner.is_none() {
                 tracing::info!(link = self.name, partner = %from, "partner locked");
                 self.partner = Some(from);
             }
-            let decoded = decode_datagram(&self.buffer[..len]);
+            let decoded = decode_datagram(&datagram);
             self.malformed += decoded.malformed as u64;
-            for (header, message, bytes) in decoded.frames {
+            for (header, message, raw) in decoded.frames {
+                if let Some(signer) = self.signer.as_mut() {
+                    let verdict = signer.check(&raw, unix_us);
+                    if !verdict.accepted() {
+                        log_rejection(self.name, verdict, &header, from, signer);
+                        continue;
+                    }
+                }
                 if let Some(t) = tlog.as_deref_mut() {
-                    t.write(unix_us, &bytes)?;
+                    match &raw {
+                        MAVLinkMessageRaw::V2(f) if f.incompatibility_flags() & 1 != 0 => {
+                            t.write(unix_us, unsigned_frame(header, &message).raw_bytes())?
+                        }
+                        MAVLinkMessageRaw::V2(f) => t.write(unix_us, f.raw_bytes())?,
+                        MAVLinkMessageRaw::V1(f) => t.write(unix_us, f.raw_bytes())?,
+                    }
                 }
                 received.push(Received {
                     header,
@@ -148,12 +270,14 @@ impl Link {
         Ok(received)
     }
 
-    /// Sends one MAVLink 2 frame from `(system_id, component_id)` to the partner.
+    /// Sends one MAVLink 2 frame from `(system_id, component_id)` to the partner (signed if
+    /// the link has a signer), after the latency.
     pub fn send(
         &mut self,
         source: (u8, u8),
         message: &MavMessage,
         unix_us: u64,
+        now: Instant,
         tlog: Option<&mut Tlog>,
     ) -> io::Result<()> {
         let sequence = self
@@ -166,25 +290,72 @@ impl Link {
             sequence: *sequence,
         };
         *sequence = sequence.wrapping_add(1);
-        let mut frame = MAVLinkV2MessageRaw::new();
-        frame.serialize_message(header, message);
+        let unsigned = unsigned_frame(header, message);
         if let Some(t) = tlog {
-            t.write(unix_us, frame.raw_bytes())?;
+            t.write(unix_us, unsigned.raw_bytes())?;
         }
+        self.stats.datagrams_out += 1;
+        if self.lost() {
+            self.stats.dropped_out += 1;
+            return Ok(());
+        }
+        let bytes = match self.signer.as_mut() {
+            Some(signer) => signer.sign(header, message, unix_us).raw_bytes().to_vec(),
+            None => unsigned.raw_bytes().to_vec(),
+        };
+        self.outbound.push_back((now + self.faults.latency, bytes));
+        self.flush(now)
+    }
+
+    /// Sends every held-back datagram that is due at wall time `now`.
+    pub fn flush(&mut self, now: Instant) -> io::Result<()> {
         let to = self.partner.unwrap_or(self.default_partner);
-        match self.socket.send_to(frame.raw_bytes(), to) {
-            Ok(_) => Ok(()),
-            // Nobody listens yet (or the partner went away): PX4 keeps sending regardless.
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    io::ErrorKind::ConnectionRefused | io::ErrorKind::WouldBlock
-                ) =>
-            {
-                Ok(())
+        while self.outbound.front().is_some_and(|(due, _)| *due <= now) {
+            let Some((_, bytes)) = self.outbound.pop_front() else {
+                break;
+            };
+            match self.socket.send_to(&bytes, to) {
+                Ok(_) => {}
+                // Nobody listens yet (or the partner went away): PX4 keeps sending regardless.
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        io::ErrorKind::ConnectionRefused | io::ErrorKind::WouldBlock
+                    ) => {}
+                Err(e) => return Err(e),
             }
-            Err(e) => Err(e),
         }
+        Ok(())
+    }
+}
+
+fn unsigned_frame(header: MavHeader, message: &MavMessage) -> MAVLinkV2MessageRaw {
+    let mut frame = MAVLinkV2MessageRaw::new();
+    frame.serialize_message(header, message);
+    frame
+}
+
+/// A warning for the first rejection of each kind on a link, debug lines for the rest (a flood
+/// must not flood the log); the counts are logged by the server and at exit.
+fn log_rejection(
+    link: &str,
+    verdict: Verdict,
+    header: &MavHeader,
+    from: SocketAddr,
+    signer: &Signer,
+) {
+    let c = &signer.counts;
+    let count = match verdict {
+        Verdict::UnsignedRejected => c.unsigned_rejected,
+        Verdict::BadSignature => c.bad_signature,
+        Verdict::Replayed => c.replayed,
+        Verdict::Accepted | Verdict::UnsignedAccepted => return,
+    };
+    let (system_id, component_id) = (header.system_id, header.component_id);
+    if count == 1 {
+        tracing::warn!(link, ?verdict, system_id, component_id, %from, "frame rejected by signing (first of its kind; later ones at debug level)");
+    } else {
+        tracing::debug!(link, ?verdict, system_id, component_id, %from, count, "frame rejected by signing");
     }
 }
 
@@ -270,7 +441,7 @@ mod tests {
         .unwrap();
         let link_addr = link.socket.local_addr().unwrap();
         let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA::DEFAULT);
-        link.send((1, 1), &hb, 0, None).unwrap();
+        link.send((1, 1), &hb, 0, Instant::now(), None).unwrap();
         let mut buf = [0u8; 512];
         sink.set_read_timeout(Some(std::time::Duration::from_secs(2)))
             .unwrap();
@@ -281,7 +452,7 @@ mod tests {
         client.send_to(&v2_frame(&hb), link_addr).unwrap();
         let mut received = Vec::new();
         for _ in 0..200 {
-            received = link.receive(0, None).unwrap();
+            received = link.receive(0, Instant::now(), None).unwrap();
             if !received.is_empty() {
                 break;
             }
@@ -289,7 +460,7 @@ mod tests {
         }
         assert_eq!(received.len(), 1);
         assert_eq!(received[0].from, client.local_addr().unwrap());
-        link.send((1, 1), &hb, 0, None).unwrap();
+        link.send((1, 1), &hb, 0, Instant::now(), None).unwrap();
         client
             .set_read_timeout(Some(std::time::Duration::from_secs(2)))
             .unwrap();

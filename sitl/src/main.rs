@@ -7,8 +7,10 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::Parser;
 use sitl::camera::CameraParams;
+use sitl::link::LinkFaults;
 use sitl::params::Params;
-use sitl::server::{CameraConfig, Config, Server};
+use sitl::server::{CameraConfig, CameraFaults, Config, Server, SigningConfig};
+use sitl::signing::SigningKey;
 use sitl::telemetry::Home;
 use sitl::world::{EstimateNoise, Scenario, WorldParams};
 
@@ -84,6 +86,62 @@ struct Cli {
     /// Also write every camera frame to DIR as frame_<sequence>.png (DIR is created).
     #[arg(long, value_name = "DIR")]
     save_frames: Option<PathBuf>,
+    /// MAVLink 2 signing: FILE holds the 32-byte secret as 64 hex digits. Everything sent is
+    /// signed (link id 0 on the GCS link, 1 onboard); wrongly signed and replayed frames are
+    /// dropped and counted.
+    #[arg(long, value_name = "FILE", conflicts_with = "signing_passphrase")]
+    signing_key: Option<PathBuf>,
+    /// MAVLink 2 signing with key = SHA-256 of TEXT, as MAVProxy's `signing setup TEXT`.
+    #[arg(long, value_name = "TEXT")]
+    signing_passphrase: Option<String>,
+    /// Also drop (and count) unsigned frames, MAVLink 1 included. Needs a signing key.
+    #[arg(long)]
+    require_signing: bool,
+    /// Drop each MAVLink datagram, in and out, on both links with probability P (seeded by --seed).
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    link_loss: f64,
+    /// Delay each MAVLink datagram, in and out, on both links by MS milliseconds of wall-clock
+    /// time (as netem would; at --speed X that is X times as much simulated time).
+    #[arg(long, value_name = "MS", default_value_t = 0.0)]
+    link_latency_ms: f64,
+    /// Drop each fresh camera frame whole with probability P (seeded by --seed): its sequence
+    /// number is used, so the receiver sees the gap.
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    camera_drop: f64,
+    /// Freeze the camera for S simulated seconds in every episode, starting
+    /// --camera-freeze-after-s after the UGV starts: it resends its last frame unchanged (same
+    /// sequence number, timestamp and pixels) at its rate.
+    #[arg(long, value_name = "S", default_value_t = 0.0)]
+    camera_freeze_s: f64,
+    /// When the freeze starts, simulated seconds after the UGV starts.
+    #[arg(long, value_name = "S", default_value_t = CameraFaults::default().freeze_after_ugv_start_s)]
+    camera_freeze_after_s: f64,
+}
+
+fn probability(name: &str, p: f64) -> anyhow::Result<f64> {
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&p),
+        "{name} must be a probability in [0, 1], not {p}"
+    );
+    Ok(p)
+}
+
+fn signing_config(cli: &Cli) -> anyhow::Result<Option<SigningConfig>> {
+    let key = match (&cli.signing_key, &cli.signing_passphrase) {
+        (Some(path), _) => SigningKey::load(path)?,
+        (None, Some(text)) => SigningKey::from_passphrase(text),
+        (None, None) => {
+            anyhow::ensure!(
+                !cli.require_signing,
+                "--require-signing needs --signing-key FILE or --signing-passphrase TEXT"
+            );
+            return Ok(None);
+        }
+    };
+    Ok(Some(SigningConfig {
+        key,
+        require_signed: cli.require_signing,
+    }))
 }
 
 fn camera_config(cli: &Cli) -> anyhow::Result<Option<CameraConfig>> {
@@ -107,6 +165,21 @@ fn camera_config(cli: &Cli) -> anyhow::Result<Option<CameraConfig>> {
     camera.fragment_bytes = cli.camera_fragment_bytes;
     camera.marker = cli.camera_marker.clone();
     camera.save_frames = cli.save_frames.clone();
+    for (name, v) in [
+        ("--camera-freeze-s", cli.camera_freeze_s),
+        ("--camera-freeze-after-s", cli.camera_freeze_after_s),
+    ] {
+        anyhow::ensure!(
+            v.is_finite() && v >= 0.0,
+            "{name} must be >= 0 seconds, not {v}"
+        );
+    }
+    camera.faults = CameraFaults {
+        drop_probability: probability("--camera-drop", cli.camera_drop)?,
+        freeze_s: cli.camera_freeze_s,
+        freeze_after_ugv_start_s: cli.camera_freeze_after_s,
+        seed: cli.seed ^ 0x6361_6d65_7261,
+    };
     Ok(Some(camera))
 }
 
@@ -120,6 +193,17 @@ fn resolve(text: &str) -> anyhow::Result<SocketAddr> {
 
 fn config(cli: Cli) -> anyhow::Result<Config> {
     let camera = camera_config(&cli)?;
+    let signing = signing_config(&cli)?;
+    anyhow::ensure!(
+        cli.link_latency_ms.is_finite() && (0.0..=60_000.0).contains(&cli.link_latency_ms),
+        "--link-latency-ms must be in [0, 60000], not {}",
+        cli.link_latency_ms
+    );
+    let link_faults = LinkFaults {
+        loss_probability: probability("--link-loss", cli.link_loss)?,
+        latency: std::time::Duration::from_secs_f64(cli.link_latency_ms / 1e3),
+        seed: cli.seed,
+    };
     anyhow::ensure!(
         cli.speed.is_finite() && cli.speed > 0.0,
         "--speed must be a positive number, not {}",
@@ -161,6 +245,8 @@ fn config(cli: Cli) -> anyhow::Result<Config> {
         world,
         home: Home::default(),
         camera,
+        signing,
+        link_faults,
     })
 }
 

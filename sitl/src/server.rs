@@ -11,11 +11,14 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use anyhow::Context;
 use mavlink::dialects::common::*;
 use mavlink::Message;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 use crate::autopilot::{Autopilot, FlightMode, VehicleView};
 use crate::camera::{Camera, CameraParams};
-use crate::link::{Link, Received, Tlog};
+use crate::link::{Link, LinkFaults, LinkStats, Received, Tlog};
 use crate::params::{Param, Params};
+use crate::signing::{Signer, SigningKey};
 use crate::telemetry::{self, Home, Schedule, Snapshot};
 use crate::world::{ControlParams, EpisodeEnd, Scenario, World, WorldParams};
 
@@ -52,7 +55,23 @@ pub struct Config {
     pub home: Home,
     /// The downward camera's frame stream; None without a camera.
     pub camera: Option<CameraConfig>,
+    /// MAVLink 2 signing on both links; None: nothing is signed, everything is accepted.
+    pub signing: Option<SigningConfig>,
+    /// Loss and latency injected on both links (each link draws its own seeded losses).
+    pub link_faults: LinkFaults,
 }
+
+/// MAVLink 2 signing of both links.
+#[derive(Debug, Clone)]
+pub struct SigningConfig {
+    pub key: SigningKey,
+    /// Reject unsigned frames (and MAVLink 1) too, not only wrongly signed and replayed ones.
+    pub require_signed: bool,
+}
+
+/// Signing link ids as PX4 SITL numbers its MAVLink channels (instances start GCS first).
+const GCS_LINK_ID: u8 = 0;
+const ONBOARD_LINK_ID: u8 = 1;
 
 /// The downward camera and where its frames go.
 #[derive(Debug, Clone)]
@@ -68,6 +87,60 @@ pub struct CameraConfig {
     pub marker: Option<PathBuf>,
     /// Also write every frame to this directory as `frame_<sequence>.png`.
     pub save_frames: Option<PathBuf>,
+    /// Dropped and frozen frames.
+    pub faults: CameraFaults,
+}
+
+/// Faults of the camera stream, in simulated time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraFaults {
+    /// Each fresh frame is dropped whole with this probability: rendered and numbered (the
+    /// receiver sees a sequence gap) but not sent.
+    pub drop_probability: f64,
+    /// How long the camera freezes, simulated seconds (0: never). A frozen camera keeps sending
+    /// at its rate, but always the last frame again, with the same sequence number, timestamp
+    /// and pixels, so a receiver can tell a stale frame from a fresh one.
+    pub freeze_s: f64,
+    /// In every episode the freeze starts this long (simulated seconds) after the UGV starts.
+    pub freeze_after_ugv_start_s: f64,
+    /// Seeds the drop draws.
+    pub seed: u64,
+}
+
+impl Default for CameraFaults {
+    fn default() -> Self {
+        Self {
+            drop_probability: 0.0,
+            freeze_s: 0.0,
+            freeze_after_ugv_start_s: 1.0,
+            seed: 0,
+        }
+    }
+}
+
+/// What the camera stream rendered, dropped and resent.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct CameraStats {
+    /// Fresh frames rendered (each got a new sequence number).
+    pub frames: u64,
+    /// Fresh frames dropped by `drop_probability`.
+    pub dropped: u64,
+    /// Frozen resends of the last frame.
+    pub frozen: u64,
+    /// Frames of which not every datagram could be sent (no receiver, a full buffer).
+    pub not_sent: u64,
+}
+
+impl CameraStats {
+    /// The counts since `earlier`, a snapshot of the same stream.
+    pub fn since(&self, earlier: &Self) -> Self {
+        Self {
+            frames: self.frames - earlier.frames,
+            dropped: self.dropped - earlier.dropped,
+            frozen: self.frozen - earlier.frozen,
+            not_sent: self.not_sent - earlier.not_sent,
+        }
+    }
 }
 
 impl CameraConfig {
@@ -79,6 +152,7 @@ impl CameraConfig {
             fragment_bytes: lvs::frame::DEFAULT_FRAGMENT_BYTES,
             marker: None,
             save_frames: None,
+            faults: CameraFaults::default(),
         }
     }
 }
@@ -105,8 +179,13 @@ struct CameraStream {
     due_index: u64,
     sequence: u32,
     datagram: Vec<u8>,
-    /// Frames of which not every datagram could be sent.
-    frames_not_sent: u64,
+    faults: CameraFaults,
+    rng: ChaCha8Rng,
+    /// The last fresh frame's header, resent while frozen.
+    last_meta: Option<lvs::frame::FrameMeta>,
+    /// The episode and boot time at which its UGV started.
+    ugv_started: Option<(u64, f64)>,
+    stats: CameraStats,
 }
 
 impl CameraStream {
@@ -150,6 +229,7 @@ impl CameraStream {
             fragment_bytes = cfg.fragment_bytes,
             marker = %cfg.marker.as_deref().map_or("built-in".into(), |p| p.display().to_string()),
             save_frames = ?cfg.save_frames,
+            faults = ?cfg.faults,
             "camera streaming"
         );
         Ok(Self {
@@ -163,13 +243,32 @@ impl CameraStream {
             due_index: 0,
             sequence: 0,
             datagram: Vec::new(),
-            frames_not_sent: 0,
+            faults: cfg.faults,
+            rng: ChaCha8Rng::seed_from_u64(cfg.faults.seed),
+            last_meta: None,
+            ugv_started: None,
+            stats: CameraStats::default(),
         })
     }
 
-    /// Renders, sends (and saves) a frame of `world` if one is due at boot time `boot_s`.
-    /// Fails only if a frame cannot be saved.
-    fn tick(&mut self, world: &World, boot_s: f64) -> anyhow::Result<()> {
+    /// Whether the camera is frozen at boot time `boot_s` of episode `episode`.
+    fn frozen(&mut self, world: &World, episode: u64, boot_s: f64) -> bool {
+        if self.faults.freeze_s <= 0.0 {
+            return false;
+        }
+        if self.ugv_started.is_none_or(|(e, _)| e != episode) {
+            self.ugv_started = world.ugv_started().then_some((episode, boot_s));
+        }
+        let Some((_, started_s)) = self.ugv_started else {
+            return false;
+        };
+        let start_s = started_s + self.faults.freeze_after_ugv_start_s;
+        (start_s..start_s + self.faults.freeze_s).contains(&boot_s)
+    }
+
+    /// Renders, sends (and saves) a frame of `world` (in episode `episode`) if one is due at boot
+    /// time `boot_s`; frozen, sends the last frame again. Fails only if a frame cannot be saved.
+    fn tick(&mut self, world: &World, episode: u64, boot_s: f64) -> anyhow::Result<()> {
         // Due times stay on the rate's grid; a frame is rendered at the first physics step at
         // or after its due time (within rounding: boot time is a sum of physics steps).
         let due = |index: u64| index as f64 * self.period_s - DUE_TOLERANCE_S;
@@ -179,26 +278,45 @@ impl CameraStream {
         while due(self.due_index) <= boot_s {
             self.due_index += 1;
         }
+        let frozen = self.frozen(world, episode, boot_s);
+        if let (true, Some(meta)) = (frozen, self.last_meta) {
+            self.stats.frozen += 1;
+            return self.send(&meta);
+        }
         self.camera.render(world, &mut self.image);
         let meta = frame_meta(&self.image, self.sequence, (boot_s * 1e6).round() as u64);
-        let mut fragments = lvs::frame::encode(&meta, self.image.as_raw(), self.fragment_bytes)
-            .context("camera frame")?;
-        while fragments.next_into(&mut self.datagram) {
-            if let Err(e) = self.socket.send_to(&self.datagram, self.addr) {
-                // No receiver, a full buffer or a down interface: the frame is lost, the
-                // simulation goes on.
-                if self.frames_not_sent == 0 {
-                    tracing::debug!(error = %e, addr = %self.addr, "camera frame not sent");
-                }
-                self.frames_not_sent += 1;
-                break;
-            }
+        self.last_meta = Some(meta);
+        self.stats.frames += 1;
+        if self.faults.drop_probability > 0.0
+            && self.rng.random::<f64>() < self.faults.drop_probability
+        {
+            self.stats.dropped += 1;
+        } else {
+            self.send(&meta)?;
         }
         if let Some(dir) = &self.save_frames {
             let path = dir.join(format!("frame_{:06}.png", self.sequence));
             save_png(&self.image, &path)?;
         }
         self.sequence = self.sequence.wrapping_add(1);
+        Ok(())
+    }
+
+    /// Sends the current image as frame `meta`, fragmented.
+    fn send(&mut self, meta: &lvs::frame::FrameMeta) -> anyhow::Result<()> {
+        let mut fragments = lvs::frame::encode(meta, self.image.as_raw(), self.fragment_bytes)
+            .context("camera frame")?;
+        while fragments.next_into(&mut self.datagram) {
+            if let Err(e) = self.socket.send_to(&self.datagram, self.addr) {
+                // No receiver, a full buffer or a down interface: the frame is lost, the
+                // simulation goes on.
+                if self.stats.not_sent == 0 {
+                    tracing::debug!(error = %e, addr = %self.addr, "camera frame not sent");
+                }
+                self.stats.not_sent += 1;
+                break;
+            }
+        }
         Ok(())
     }
 }
@@ -246,6 +364,13 @@ pub struct Server {
     camera: Option<CameraStream>,
     /// Simulation time since start (PX4's boot time), seconds.
     boot_s: f64,
+    /// Wall time of the current loop iteration (the links' latency runs on it).
+    now: Instant,
+    /// The counters at the last episode report, so each report counts its own episode.
+    reported_links: [LinkStats; 2],
+    reported_camera: CameraStats,
+    /// Signing rejections at the last log line about them, and when it was (boot time).
+    logged_rejections: (u64, f64),
 }
 
 fn unix_us() -> u64 {
@@ -304,6 +429,22 @@ impl Server {
             SocketAddr::from((local, 14550)),
         )
         .with_context(|| format!("cannot bind UDP port {} (GCS link)", 18570 + u32::from(i)))?;
+        let setup = |link: Link, link_id: u8| {
+            let link = link.with_faults(LinkFaults {
+                // Each link draws its own losses from the run's seed.
+                seed: cfg.link_faults.seed ^ (0x6c69_6e6b_0000 + u64::from(link_id)),
+                ..cfg.link_faults
+            });
+            match &cfg.signing {
+                Some(signing) => link.with_signer(Signer::new(
+                    signing.key.clone(),
+                    link_id,
+                    signing.require_signed,
+                )),
+                None => link,
+            }
+        };
+        let links = [setup(onboard, ONBOARD_LINK_ID), setup(gcs, GCS_LINK_ID)];
         let tlog = match &cfg.tlog {
             Some(path) => Some(
                 Tlog::create(path)
@@ -321,7 +462,7 @@ impl Server {
         let episode = Episode::new(&cfg, 0);
         Ok(Self {
             params: cfg.params.clone(),
-            links: [onboard, gcs],
+            links,
             schedules: [
                 Schedule::new(telemetry::ONBOARD_RATES_HZ),
                 Schedule::new(telemetry::GCS_RATES_HZ),
@@ -331,6 +472,10 @@ impl Server {
             episode,
             camera,
             boot_s: 0.0,
+            now: Instant::now(),
+            reported_links: [LinkStats::default(); 2],
+            reported_camera: CameraStats::default(),
+            logged_rejections: (0, 0.0),
             cfg,
         })
     }
@@ -344,21 +489,27 @@ impl Server {
         tracing::info!(scenario = %self.cfg.scenario.name, seed = self.cfg.seed, "episode 0 starts");
         loop {
             let now_us = unix_us();
+            self.now = Instant::now();
             for link in [ONBOARD, GCS] {
-                let received = self.links[link].receive(now_us, self.tlog.as_mut())?;
+                let received = self.links[link].receive(now_us, self.now, self.tlog.as_mut())?;
                 for rx in received {
                     self.handle(link, rx, now_us)?;
                 }
             }
             self.step(dt_s);
             if let Some(camera) = self.camera.as_mut() {
-                camera.tick(&self.episode.world, self.boot_s)?;
+                camera.tick(&self.episode.world, self.episode.index, self.boot_s)?;
             }
             if self.bookkeep_episode(events, now_us)? {
                 break;
             }
             self.send_telemetry(now_us)?;
             self.send_notices(now_us)?;
+            for link in &mut self.links {
+                link.flush(self.now)
+                    .with_context(|| format!("{} link: send failed", link.name))?;
+            }
+            self.log_signing_rejections();
 
             if let Some(tlog) = self.tlog.as_mut() {
                 if last_flush.elapsed() >= TLOG_FLUSH_PERIOD {
@@ -376,13 +527,68 @@ impl Server {
             tlog.flush()?;
         }
         if let Some(camera) = &self.camera {
+            let stats = camera.stats;
             tracing::info!(
-                frames = camera.sequence,
-                frames_not_sent = camera.frames_not_sent,
+                frames = stats.frames,
+                dropped = stats.dropped,
+                frozen = stats.frozen,
+                not_sent = stats.not_sent,
                 "camera stream ends"
             );
         }
+        for link in &self.links {
+            let stats = link.stats();
+            tracing::info!(
+                link = link.name,
+                datagrams_in = stats.datagrams_in,
+                datagrams_out = stats.datagrams_out,
+                dropped_in = stats.dropped_in,
+                dropped_out = stats.dropped_out,
+                "link totals"
+            );
+            if let Some(signer) = link.signer() {
+                let c = signer.counts;
+                tracing::info!(
+                    link = link.name,
+                    accepted = c.accepted,
+                    unsigned_accepted = c.unsigned_accepted,
+                    unsigned_rejected = c.unsigned_rejected,
+                    bad_signature = c.bad_signature,
+                    replayed = c.replayed,
+                    "signing totals"
+                );
+            }
+        }
         Ok(())
+    }
+
+    /// One log line with the signing counts of both links when frames were rejected since the
+    /// last such line, at most once per simulated second.
+    fn log_signing_rejections(&mut self) {
+        let rejected: u64 = self
+            .links
+            .iter()
+            .filter_map(|l| l.signer().map(|s| s.counts.rejected()))
+            .sum();
+        let (logged, at_s) = self.logged_rejections;
+        if rejected == logged || self.boot_s - at_s < 1.0 {
+            return;
+        }
+        self.logged_rejections = (rejected, self.boot_s);
+        for link in &self.links {
+            if let Some(signer) = link.signer() {
+                let c = signer.counts;
+                tracing::info!(
+                    link = link.name,
+                    accepted = c.accepted,
+                    unsigned_accepted = c.unsigned_accepted,
+                    unsigned_rejected = c.unsigned_rejected,
+                    bad_signature = c.bad_signature,
+                    replayed = c.replayed,
+                    "signing counts"
+                );
+            }
+        }
     }
 
     fn step(&mut self, dt_s: f64) {
@@ -443,6 +649,7 @@ impl Server {
             "time_s": end.t_s,
             "scenario": self.cfg.scenario.name,
             "seed": self.episode.seed,
+            "faults": self.fault_counts(),
         });
         writeln!(events, "{line}").context("cannot write the episode event to stdout")?;
         events.flush()?;
@@ -452,6 +659,22 @@ impl Server {
             self.episode.index, end.reason, end.landing_distance_m
         );
         self.broadcast_text(MavSeverity::MAV_SEVERITY_NOTICE, &text, now_us)
+    }
+
+    /// What the links and the camera carried and dropped since the last report.
+    fn fault_counts(&mut self) -> serde_json::Value {
+        let onboard = self.links[ONBOARD].stats();
+        let gcs = self.links[GCS].stats();
+        let mut counts = serde_json::json!({
+            "onboard": onboard.since(&self.reported_links[ONBOARD]),
+            "gcs": gcs.since(&self.reported_links[GCS]),
+        });
+        self.reported_links = [onboard, gcs];
+        if let Some(camera) = &self.camera {
+            counts["camera"] = serde_json::json!(camera.stats.since(&self.reported_camera));
+            self.reported_camera = camera.stats;
+        }
+        counts
     }
 
     fn snapshot(&self, now_us: u64) -> Snapshot<'_> {
@@ -473,7 +696,7 @@ impl Server {
         now_us: u64,
     ) -> anyhow::Result<()> {
         self.links[link]
-            .send(source, message, now_us, self.tlog.as_mut())
+            .send(source, message, now_us, self.now, self.tlog.as_mut())
             .with_context(|| format!("{} link: send failed", self.links[link].name))
     }
 
@@ -735,6 +958,7 @@ mod tests {
             fragment_bytes: 1000,
             marker: None,
             save_frames,
+            faults: CameraFaults::default(),
         }
     }
 
@@ -749,7 +973,7 @@ mod tests {
         for _ in 0..(seconds / dt_s).round() as usize {
             world.step(&climb, true, dt_s);
             boot_s += dt_s;
-            stream.tick(&world, boot_s).expect("tick");
+            stream.tick(&world, 0, boot_s).expect("tick");
             after_tick();
         }
     }
@@ -783,7 +1007,7 @@ mod tests {
                 "frame {k}: {late_us} us late"
             );
         }
-        assert_eq!(stream.frames_not_sent, 0);
+        assert_eq!(stream.stats.not_sent, 0);
     }
 
     #[test]
@@ -799,6 +1023,7 @@ mod tests {
             CameraStream::open(&small_camera(closed, Some(dir.join("a"))), 0).expect("open");
         run(&mut stream, 0.2, || {});
         assert_eq!(stream.sequence, 6, "due at 0, 0.04, ..., 0.2 s");
+        assert_eq!(stream.stats.frames, 6);
         for k in 0..6 {
             let saved =
                 image::open(dir.join("a").join(format!("frame_{k:06}.png"))).expect("a PNG");
