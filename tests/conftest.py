@@ -8,6 +8,7 @@ and converted to wall time with `wall()`.
 import itertools
 import json
 import os
+import re
 import subprocess
 import threading
 import time
@@ -45,8 +46,9 @@ def wall(sim_s):
 class Sitl:
     """A running `sitl` and a pymavlink connection on its onboard link."""
 
-    def __init__(self, instance, args, log_path, connect=True):
+    def __init__(self, instance, args, log_path, connect=True, signing_key=None):
         self.instance = instance
+        self.log_path = log_path
         self.events = []
         self._log = open(log_path, "w")
         cmd = [SITL_BIN, "--instance", str(instance), "--speed", str(SPEED), *args]
@@ -65,6 +67,10 @@ class Sitl:
             except OSError:
                 self.close()  # never leave the sitl process behind
                 raise
+            if signing_key is not None:
+                # Sign everything sent; accept only correctly signed frames (refuse unsigned).
+                self.mav.setup_signing(signing_key, sign_outgoing=True,
+                                       allow_unsigned_callback=lambda _mav, _msg_id: False)
             self._streamer.start()
 
     def _read_events(self):
@@ -162,6 +168,12 @@ class Sitl:
         assert p is not None, "did not settle at the takeoff altitude"
         return p
 
+    def log_lines(self, containing):
+        """The lines of sitl's log (stderr) that contain `containing`, colour codes removed."""
+        self._log.flush()
+        text = re.sub(r"\x1b\[[0-9;]*m", "", Path(self.log_path).read_text())
+        return [line for line in text.splitlines() if containing in line]
+
     def wait_event(self, sim_timeout_s):
         deadline = time.monotonic() + wall(sim_timeout_s)
         while time.monotonic() < deadline and not self.events:
@@ -188,9 +200,9 @@ def start_sitl(tmp_path):
     """Factory: start_sitl(*args) -> Sitl on a fresh instance; all are stopped at teardown."""
     started = []
 
-    def start(*args, connect=True):
+    def start(*args, connect=True, signing_key=None):
         instance = next(_instances)
-        s = Sitl(instance, list(args), tmp_path / f"sitl-{instance}.log", connect)
+        s = Sitl(instance, list(args), tmp_path / f"sitl-{instance}.log", connect, signing_key)
         started.append(s)
         return s
 

@@ -207,8 +207,8 @@ impl Link {
     }
 
     /// Everything delivered since the last call (at wall time `now`), decoded, and accepted by
-    /// the signer if there is one. Locks the partner on the first delivered datagram. Accepted
-    /// frames go to the tlog.
+    /// the signer if there is one. Locks the partner on the first accepted frame (a malformed
+    /// or rejected datagram does not). Accepted frames go to the tlog.
     pub fn receive(
         &mut self,
         unix_us: u64,
@@ -237,10 +237,6 @@ impl Link {
             let Some((_, datagram, from)) = self.inbound.pop_front() else {
                 break;
             };
-            if self.partner.is_none() {
-                tracing::info!(link = self.name, partner = %from, "partner locked");
-                self.partner = Some(from);
-            }
             let decoded = decode_datagram(&datagram);
             self.malformed += decoded.malformed as u64;
             for (header, message, raw) in decoded.frames {
@@ -250,6 +246,11 @@ impl Link {
                         log_rejection(self.name, verdict, &header, from, signer);
                         continue;
                     }
+                }
+                // With a signer only an accepted frame may choose where the link sends.
+                if self.partner.is_none() {
+                    tracing::info!(link = self.name, partner = %from, "partner locked");
+                    self.partner = Some(from);
                 }
                 if let Some(t) = tlog.as_deref_mut() {
                     match &raw {
