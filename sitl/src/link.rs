@@ -470,4 +470,137 @@ mod tests {
         let d = decode_datagram(&buf[..n]);
         assert_eq!(d.frames[0].0.sequence, 1, "sequence counts per source");
     }
+
+    /// Sends `n` heartbeats through a link with `faults` and returns the sequence numbers that
+    /// arrive, flushing at `now + flush_after`.
+    fn survivors(faults: LinkFaults, n: usize, flush_after: Duration) -> Vec<u8> {
+        let sink = UdpSocket::bind("127.0.0.1:0").unwrap();
+        sink.set_nonblocking(true).unwrap();
+        let mut link = Link::bind(
+            "test",
+            "127.0.0.1:0".parse().unwrap(),
+            sink.local_addr().unwrap(),
+        )
+        .unwrap()
+        .with_faults(faults);
+        let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA::DEFAULT);
+        let now = Instant::now();
+        for _ in 0..n {
+            link.send((1, 1), &hb, 0, now, None).unwrap();
+        }
+        link.flush(now + flush_after).unwrap();
+        let stats = link.stats();
+        assert_eq!(stats.datagrams_out, n as u64);
+        let mut buf = [0u8; 512];
+        let mut got = Vec::new();
+        std::thread::sleep(Duration::from_millis(50));
+        while let Ok(len) = sink.recv(&mut buf) {
+            got.push(decode_datagram(&buf[..len]).frames[0].0.sequence);
+        }
+        if !link.outbound.is_empty() {
+            assert!(got.is_empty(), "held back until due");
+        } else {
+            assert_eq!(got.len() as u64, stats.datagrams_out - stats.dropped_out);
+        }
+        got
+    }
+
+    #[test]
+    fn loss_is_seeded_and_drops_about_its_share() {
+        let faults = |seed| LinkFaults {
+            loss_probability: 0.3,
+            seed,
+            ..LinkFaults::default()
+        };
+        let a = survivors(faults(1), 200, Duration::ZERO);
+        assert_eq!(
+            a,
+            survivors(faults(1), 200, Duration::ZERO),
+            "same seed, same drops"
+        );
+        assert_ne!(a, survivors(faults(2), 200, Duration::ZERO));
+        assert!(
+            (120..=160).contains(&a.len()),
+            "{} of 200 survived",
+            a.len()
+        );
+        assert_eq!(
+            survivors(LinkFaults::default(), 50, Duration::ZERO).len(),
+            50
+        );
+    }
+
+    #[test]
+    fn latency_holds_datagrams_until_they_are_due() {
+        let faults = LinkFaults {
+            latency: Duration::from_millis(50),
+            ..LinkFaults::default()
+        };
+        assert!(survivors(faults, 5, Duration::from_millis(49)).is_empty());
+        assert_eq!(
+            survivors(faults, 5, Duration::from_millis(50)),
+            vec![0, 1, 2, 3, 4]
+        );
+    }
+
+    #[test]
+    fn a_signing_link_signs_what_it_sends_and_drops_what_fails_the_check() {
+        use crate::signing::{Signer, SigningKey};
+        let key = SigningKey::from_bytes([3; 32]);
+        let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let mut link = Link::bind(
+            "test",
+            "127.0.0.1:0".parse().unwrap(),
+            peer.local_addr().unwrap(),
+        )
+        .unwrap()
+        .with_signer(Signer::new(key.clone(), 1, true));
+        let link_addr = link.socket.local_addr().unwrap();
+        let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA::DEFAULT);
+        link.send((1, 1), &hb, 1_800_000_000_000_000, Instant::now(), None)
+            .unwrap();
+        let mut buf = [0u8; 512];
+        peer.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        let n = peer.recv(&mut buf).unwrap();
+        let mut checker = Signer::new(key.clone(), 0, true);
+        let mut reader = MavlinkReader::new(&buf[..n]);
+        let raw = reader.read_any_raw_message::<MavMessage>().unwrap();
+        assert_eq!(
+            checker.check(&raw, 1_800_000_000_000_000),
+            Verdict::Accepted
+        );
+
+        // An unsigned frame and a correctly signed one from the peer: only the signed one is
+        // delivered, and only it locks the partner.
+        let stranger = UdpSocket::bind("127.0.0.1:0").unwrap();
+        stranger.send_to(&v2_frame(&hb), link_addr).unwrap();
+        let mut signer = Signer::new(key, 0, false);
+        let signed = signer.sign(
+            MavHeader {
+                system_id: 255,
+                component_id: 190,
+                sequence: 0,
+            },
+            &hb,
+            1_800_000_000_000_000,
+        );
+        std::thread::sleep(Duration::from_millis(20));
+        peer.send_to(signed.raw_bytes(), link_addr).unwrap();
+        let mut received = Vec::new();
+        for _ in 0..200 {
+            received.extend(
+                link.receive(1_800_000_000_000_000, Instant::now(), None)
+                    .unwrap(),
+            );
+            if !received.is_empty() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert_eq!(received.len(), 1);
+        assert_eq!(received[0].from, peer.local_addr().unwrap());
+        assert_eq!(link.partner, Some(peer.local_addr().unwrap()));
+        let counts = link.signer().unwrap().counts;
+        assert_eq!((counts.accepted, counts.unsigned_rejected), (1, 1));
+    }
 }

@@ -1011,6 +1011,40 @@ mod tests {
     }
 
     #[test]
+    fn camera_drops_are_seeded_and_leave_sequence_gaps() {
+        let received = |seed| {
+            let receiver = UdpSocket::bind("127.0.0.1:0").expect("bind");
+            receiver.set_nonblocking(true).expect("nonblocking");
+            let mut cfg = small_camera(receiver.local_addr().expect("addr"), None);
+            cfg.faults.drop_probability = 0.5;
+            cfg.faults.seed = seed;
+            let mut stream = CameraStream::open(&cfg, 0).expect("open");
+            let mut reassembler = Reassembler::default();
+            let mut sequences = Vec::new();
+            let mut buf = vec![0u8; 65_536];
+            run(&mut stream, 2.0, || {
+                while let Ok(n) = receiver.recv(&mut buf) {
+                    if let Pushed::Completed(sequence) = reassembler.push(&buf[..n]) {
+                        sequences.push(sequence);
+                    }
+                }
+            });
+            let stats = stream.stats;
+            assert_eq!(stats.frames, 51);
+            assert_eq!(sequences.len() as u64, stats.frames - stats.dropped);
+            sequences
+        };
+        let a = received(4);
+        assert_eq!(a, received(4), "same seed, same drops");
+        assert_ne!(a, received(5));
+        assert!(
+            (15..=36).contains(&a.len()),
+            "{} of 51 frames sent",
+            a.len()
+        );
+    }
+
+    #[test]
     fn no_receiver_is_fine_and_frames_are_saved() {
         let dir = std::env::temp_dir().join(format!("sitl-frames-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
