@@ -603,4 +603,45 @@ mod tests {
         let counts = link.signer().unwrap().counts;
         assert_eq!((counts.accepted, counts.unsigned_rejected), (1, 1));
     }
+
+    #[test]
+    fn the_tlog_holds_signed_frames_without_their_signature() {
+        use crate::signing::{Signer, SigningKey};
+        let path = std::env::temp_dir().join(format!("sitl-signed-{}.tlog", std::process::id()));
+        let mut tlog = Tlog::create(&path).unwrap();
+        let sink = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let mut link = Link::bind(
+            "test",
+            "127.0.0.1:0".parse().unwrap(),
+            sink.local_addr().unwrap(),
+        )
+        .unwrap()
+        .with_signer(Signer::new(SigningKey::from_bytes([5; 32]), 1, false));
+        let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA::DEFAULT);
+        link.send(
+            (1, 1),
+            &hb,
+            1_800_000_000_000_000,
+            Instant::now(),
+            Some(&mut tlog),
+        )
+        .unwrap();
+        tlog.flush().unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let _ = std::fs::remove_file(&path);
+        let frame = &bytes[8..];
+        assert_eq!(frame[2] & 1, 0, "no signed flag");
+        let d = decode_datagram(frame);
+        assert_eq!((d.frames.len(), d.malformed), (1, 0));
+        assert_eq!(
+            frame.len(),
+            10 + usize::from(frame[1]) + 2,
+            "no signature block"
+        );
+        let mut wire = [0u8; 512];
+        sink.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        let n = sink.recv(&mut wire).unwrap();
+        assert_eq!(wire[2] & 1, 1, "signed on the wire");
+        assert_eq!(n, frame.len() + 13);
+    }
 }
