@@ -48,12 +48,12 @@ fn main() {
                 }
                 .expect("learner");
                 learner
-                    .train(&replay, batch, 20, &mut rng)
+                    .train(&replay, None, batch, 20, &mut rng)
                     .expect("warm-up");
                 let updates = 300;
                 let t = Instant::now();
                 learner
-                    .train(&replay, batch, updates, &mut rng)
+                    .train(&replay, None, batch, updates, &mut rng)
                     .expect("updates");
                 let s = t.elapsed().as_secs_f64();
                 println!(

@@ -201,12 +201,7 @@ mod tests {
     }
 
     fn controller() -> PidController {
-        PidController::new(
-            PidParams::default(),
-            camera(),
-            [2.0, 2.0, 1.0],
-            0.1,
-        )
+        PidController::new(PidParams::default(), camera(), [2.0, 2.0, 1.0], 0.1)
     }
 
     fn seen_at(center_px: [f32; 2]) -> LvsOutput {

@@ -127,10 +127,13 @@ impl Learner {
         }
     }
 
-    /// `updates` updates on mini-batches of `batch_size` drawn from `replay` with `rng`.
+    /// `updates` updates on mini-batches of `batch_size` drawn from `replay` with `rng`. With
+    /// `bc = Some((demos, alpha))` (TD3 only) every update also draws a mini-batch of
+    /// demonstrations and the actor follows TD3+BC with weight `alpha` (`td3` module docs).
     pub fn train(
         &mut self,
         replay: &ReplayBuffer,
+        bc: Option<(&ReplayBuffer, f64)>,
         batch_size: usize,
         updates: usize,
         rng: &mut ChaCha8Rng,
@@ -141,14 +144,23 @@ impl Learner {
             let Some(batch) = replay.sample(batch_size, rng, &device)? else {
                 break;
             };
+            let demos = match bc {
+                Some((demos, alpha)) => demos
+                    .sample(batch_size, rng, &device)?
+                    .map(|batch| (batch, alpha)),
+                None => None,
+            };
             let (c, a) = match self {
                 Learner::Td3(l) => {
+                    let losses = l.update(&batch, demos.as_ref().map(|(b, a)| (b, *a)))?;
+                    (losses.critic, losses.actor)
+                }
+                Learner::Sac(l) if demos.is_none() => {
                     let losses = l.update(&batch)?;
                     (losses.critic, losses.actor)
                 }
-                Learner::Sac(l) => {
-                    let losses = l.update(&batch)?;
-                    (losses.critic, losses.actor)
+                Learner::Sac(_) => {
+                    candle_core::bail!("learning from demonstrations is implemented for TD3 only")
                 }
             };
             critic += c as f64;
@@ -255,7 +267,7 @@ mod tests {
                 replay.push(&[x], &[a], r, &[next], false);
                 x = next;
             }
-            learner.train(&replay, 64, 30, &mut rng).unwrap();
+            learner.train(&replay, None, 64, 30, &mut rng).unwrap();
         }
         let after = evaluate(&mut learner);
         let probe = [-0.8f32, 0.0, 0.8]

@@ -3,10 +3,22 @@
 //! Frontier distribution, and one `EpisodeRecord` per episode for the caller to log.
 //!
 //! Seeds: trial i of a run with seed S uses S + i. From it come, on separate ChaCha streams, the
-//! learner's weights and noise, the replay sampling, the curriculum, the episode seeds and the
-//! warm-up actions, so the same seed gives the same trial bit for bit.
+//! learner's weights and noise, the replay sampling, the curriculum, the episode seeds, the
+//! warm-up actions and the demonstrations' tasks and seeds, so the same seed gives the same
+//! trial bit for bit.
+//!
+//! Learning from demonstrations (`Demos`, TD3 only, off in the `paper` preset): before the
+//! first training episode the PID baseline (`baseline`, the pilot of `evaluate --controller
+//! pid`) flies `demo_episodes` tasks drawn from the Frontier ranges through the same env, LVS
+//! and observation layout; every transition goes into the replay buffer, those of its
+//! successful flights also into a demonstration buffer. Then `bc_updates` TD3 updates on the
+//! demonstrations whose actor loss is the MSE to the demonstrated action (a behaviour-cloning
+//! warm start; the critics learn the demonstrations' values meanwhile), and with `bc_alpha`
+//! > 0 every later actor update is TD3+BC's (Fujimoto & Gu 2021) on a demonstration batch.
 
+use crate::baseline::PidParams;
 use crate::env::{EnvError, EnvParams, LandingEnv};
+use crate::evaluate::{PidPilot, Pilot};
 use crate::land_acl::{LandAcl, LandAclConfig, Task, TaskType};
 use crate::learner::{Algo, Learner, Schedule};
 use crate::replay::ReplayBuffer;
@@ -41,6 +53,42 @@ impl Curriculum {
 /// Names of the presets: `paper` (section 4) and `fast` (ours, measured in the README).
 pub const PRESETS: [&str; 2] = ["paper", "fast"];
 
+/// Learning from demonstrations flown by the PID baseline (module docs). `Default`: none (the
+/// paper learns from scratch).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(deny_unknown_fields, default)]
+pub struct Demos {
+    /// Episodes the PID baseline flies before training, on Frontier tasks, prefilled into the
+    /// replay buffer (paper: 0).
+    #[arg(long, default_value_t = 0)]
+    pub demo_episodes: usize,
+    /// Behaviour-cloning warm start: TD3 updates on the successful demonstrations with the
+    /// actor's loss the MSE to the demonstrated action; every `policy_delay`-th moves the actor
+    /// (paper: 0).
+    #[arg(long, default_value_t = 0)]
+    pub bc_updates: usize,
+    /// TD3+BC's alpha for every actor update of the training (lambda = alpha / mean|Q|, plus
+    /// the MSE on a demonstration batch); 0 is plain TD3 (paper: 0; Fujimoto & Gu: 2.5).
+    #[arg(long, default_value_t = 0.0)]
+    pub bc_alpha: f64,
+    /// DAgger (Ross et al. 2011): in every training episode the PID also computes its action
+    /// for each observation the learner meets, and the pair joins the demonstrations TD3+BC
+    /// clones, so the cloning covers the states the learner's own mistakes lead to (paper: no).
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    pub relabel: bool,
+}
+
+impl Default for Demos {
+    fn default() -> Self {
+        Self {
+            demo_episodes: 0,
+            bc_updates: 0,
+            bc_alpha: 0.0,
+            relabel: false,
+        }
+    }
+}
+
 /// Everything a training run is made of; written to DIR/config.toml. Only the section of the
 /// chosen algorithm (`td3` or `sac`) is used.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -70,6 +118,9 @@ pub struct TrainConfig {
     /// Land-ACL's parameters.
     #[serde(default)]
     pub land_acl: LandAclConfig,
+    /// Learning from demonstrations (none in the paper preset).
+    #[serde(default)]
+    pub demos: Demos,
     /// The environment.
     #[serde(default)]
     pub env: EnvParams,
@@ -106,6 +157,7 @@ impl TrainConfig {
             td3: Td3Config::default(),
             sac: SacConfig::default(),
             land_acl: LandAclConfig::default(),
+            demos: Demos::default(),
             env: EnvParams::default(),
         };
         match name {
@@ -114,13 +166,28 @@ impl TrainConfig {
                 schedule: Schedule {
                     batch_size: 128,
                     updates_per_step: 1.0,
-                    random_steps: 1_000,
+                    // The demonstrations replace TD3's random warm-up.
+                    random_steps: if algo == Algo::Td3 { 0 } else { 1_000 },
                     ..Schedule::default()
                 },
                 td3: Td3Config {
                     actor_lr: 3e-4,
                     hidden: vec![64, 64],
                     ..Td3Config::default()
+                },
+                // TD3 starts from the PID's demonstrations, cloned, and keeps TD3+BC's pull
+                // towards them; SAC gets the demonstrations in its replay buffer only.
+                demos: match algo {
+                    Algo::Td3 => Demos {
+                        demo_episodes: 30,
+                        bc_updates: 2_000,
+                        bc_alpha: 2.5,
+                        relabel: false,
+                    },
+                    Algo::Sac => Demos {
+                        demo_episodes: 30,
+                        ..Demos::default()
+                    },
                 },
                 sac: SacConfig {
                     actor_lr: 3e-4,
@@ -159,6 +226,20 @@ impl TrainConfig {
         if acl.test_successes > acl.test_episodes {
             return bad("land_acl: test_successes must not exceed test_episodes");
         }
+        let demos = &self.demos;
+        if !(demos.bc_alpha.is_finite() && demos.bc_alpha >= 0.0) {
+            return bad("demos: bc_alpha must be a number >= 0");
+        }
+        let learns_from_demos = demos.bc_updates > 0 || demos.bc_alpha > 0.0;
+        if learns_from_demos && self.algo != Algo::Td3 {
+            return bad("demos: bc_updates and bc_alpha are implemented for td3 only");
+        }
+        if demos.relabel && demos.bc_alpha == 0.0 {
+            return bad("demos: relabel needs bc_alpha > 0 (the relabelled actions are cloned)");
+        }
+        if learns_from_demos && demos.demo_episodes == 0 {
+            return bad("demos: bc_updates and bc_alpha need demo_episodes > 0");
+        }
         self.env.validate()?;
         Ok(())
     }
@@ -171,6 +252,8 @@ pub enum Phase {
     Train,
     /// Land-ACL capability test at the critical difficulty, without exploration.
     Test,
+    /// A demonstration flown by the PID baseline before training.
+    Demo,
 }
 
 impl Phase {
@@ -179,6 +262,7 @@ impl Phase {
         match self {
             Phase::Train => "train",
             Phase::Test => "test",
+            Phase::Demo => "demo",
         }
     }
 }
@@ -234,6 +318,7 @@ const STREAM_REPLAY: u64 = 1;
 const STREAM_CURRICULUM_TASKS: u64 = 2;
 const STREAM_EPISODES: u64 = 3;
 const STREAM_WARMUP: u64 = 4;
+const STREAM_DEMOS: u64 = 5;
 
 fn stream(seed: u64, id: u64) -> ChaCha8Rng {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -253,6 +338,11 @@ pub struct Trial {
     task_rng: ChaCha8Rng,
     episode_rng: ChaCha8Rng,
     warmup_rng: ChaCha8Rng,
+    /// The successful demonstrations and the relabelled states (empty without them).
+    demos: ReplayBuffer,
+    /// The PID baseline: the demonstrator and the relabeller.
+    pid: PidPilot,
+    demos_flown: bool,
     steps_done: usize,
     episodes_done: usize,
 }
@@ -286,6 +376,9 @@ impl Trial {
             task_rng: stream(seed, STREAM_CURRICULUM_TASKS),
             episode_rng: stream(seed, STREAM_EPISODES),
             warmup_rng: stream(seed, STREAM_WARMUP),
+            demos: ReplayBuffer::new(config.schedule.replay_capacity, n_obs, 3),
+            pid: PidPilot::new(PidParams::default(), &config.env),
+            demos_flown: false,
             steps_done: 0,
             episodes_done: 0,
         })
@@ -306,16 +399,39 @@ impl Trial {
         &self.env
     }
 
-    /// Flies one episode of `task`, storing its transitions; explores when `explore`.
+    /// Flies one episode of `task` with the learner, storing its transitions; explores when
+    /// `explore` (and then, with `relabel`, stores the PID's actions as demonstrations).
     fn fly(&mut self, task: &Task, explore: bool) -> Result<Flight, RunError> {
         let seed = self.episode_rng.next_u64();
+        self.fly_seeded(task, seed, explore, false)
+    }
+
+    /// Flies `task` with world seed `seed`, by the learner or (`pid_flies`) by the PID
+    /// baseline, storing every transition in the replay buffer, a successful PID flight's in
+    /// `demos`, and when relabelling the PID's action for every state the learner visits.
+    fn fly_seeded(
+        &mut self,
+        task: &Task,
+        seed: u64,
+        explore: bool,
+        pid_flies: bool,
+    ) -> Result<Flight, RunError> {
         let mut obs = self.env.reset(&task.episode(seed), seed);
+        let relabel = explore && !pid_flies && self.config.demos.relabel;
+        self.pid.reset();
+        let mut flown = Vec::new();
         let (mut episode_return, mut steps) = (0f32, 0usize);
         // The episode can end in the take-off, before any control step.
         let mut end = self.env.world().episode_end();
         while end.is_none() {
-            let action: Vec<f32> = if explore && self.steps_done < self.config.schedule.random_steps
-            {
+            let pid_action = if pid_flies || relabel {
+                Some(self.pid.act(&self.env, &obs).map_err(RunError::Invalid)?)
+            } else {
+                None
+            };
+            let action: Vec<f32> = if let (true, Some(a)) = (pid_flies, pid_action) {
+                a.to_vec()
+            } else if explore && self.steps_done < self.config.schedule.random_steps {
                 (0..3)
                     .map(|_| self.warmup_rng.random_range(-1.0f32..=1.0))
                     .collect()
@@ -327,6 +443,12 @@ impl Trial {
             let terminal = step.end.is_some_and(|e| e.reason != EndReason::Timeout);
             self.replay
                 .push(&obs, &action, step.reward, &step.obs, terminal);
+            if pid_flies {
+                flown.push((obs.clone(), action, step.reward, step.obs.clone(), terminal));
+            } else if let Some(label) = pid_action {
+                self.demos
+                    .push(&obs, &label, step.reward, &step.obs, terminal);
+            }
             episode_return += step.reward;
             steps += 1;
             if explore {
@@ -336,6 +458,11 @@ impl Trial {
             end = step.end;
         }
         let end = end.ok_or_else(|| RunError::Invalid("episode ended without an end".into()))?;
+        if end.outcome == Outcome::Success {
+            for (obs, action, reward, next_obs, terminal) in &flown {
+                self.demos.push(obs, action, *reward, next_obs, *terminal);
+            }
+        }
         Ok(Flight {
             episode_return,
             success: end.outcome == Outcome::Success,
@@ -348,6 +475,12 @@ impl Trial {
     /// One training episode, then the updates, then (when due) a capability test; returns
     /// the training episode's record and those of the test episodes.
     pub fn next_episode(&mut self) -> Result<Vec<EpisodeRecord>, RunError> {
+        let mut records = if self.demos_flown {
+            Vec::new()
+        } else {
+            self.demos_flown = true;
+            self.learn_from_demonstrations()?
+        };
         let (task_type, task, probability, draws) = match &mut self.acl {
             Some(acl) => {
                 let p = acl.propose()?;
@@ -362,8 +495,11 @@ impl Trial {
         };
         let flight = self.fly(&task, true)?;
         let updates = self.config.schedule.updates_after_episode(flight.steps);
+        let alpha = self.config.demos.bc_alpha;
+        let bc = (alpha > 0.0 && !self.demos.is_empty()).then_some((&self.demos, alpha));
         let losses = self.learner.train(
             &self.replay,
+            bc,
             self.config.schedule.batch_size,
             updates,
             &mut self.replay_rng,
@@ -373,7 +509,7 @@ impl Trial {
             None => f32::NAN,
         };
         self.episodes_done += 1;
-        let mut records = vec![EpisodeRecord {
+        records.push(EpisodeRecord {
             trial: self.index,
             episode: self.episodes_done,
             phase: Phase::Train,
@@ -390,13 +526,68 @@ impl Trial {
             critic_loss: losses.critic,
             actor_loss: losses.actor,
             task_type_after: task_type,
-        }];
+        });
         let test_due = self
             .acl
             .as_ref()
             .is_some_and(|acl| acl.test_due(self.episodes_done));
         if test_due {
             records.extend(self.capability_test()?);
+        }
+        Ok(records)
+    }
+
+    /// The demonstrations and the behaviour-cloning warm start (module docs); a record per
+    /// demonstration (phase `demo`, episode 0, the warm start's losses on the last one).
+    fn learn_from_demonstrations(&mut self) -> Result<Vec<EpisodeRecord>, RunError> {
+        let n = self.config.demos.demo_episodes;
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let mut rng = stream(
+            self.config.seed.wrapping_add(self.index as u64),
+            STREAM_DEMOS,
+        );
+        let mut records = Vec::with_capacity(n);
+        for _ in 0..n {
+            let task = TaskType::Frontier.draw(&mut rng);
+            let seed = rng.next_u64();
+            let flight = self.fly_seeded(&task, seed, false, true)?;
+            records.push(EpisodeRecord {
+                trial: self.index,
+                episode: 0,
+                phase: Phase::Demo,
+                task_type: TaskType::Frontier,
+                task,
+                probability: f32::NAN,
+                draws: 0,
+                episode_return: flight.episode_return,
+                success: flight.success,
+                reason: flight.reason,
+                landing_distance_m: flight.landing_distance_m,
+                steps: flight.steps,
+                dd_loss: f32::NAN,
+                critic_loss: f32::NAN,
+                actor_loss: f32::NAN,
+                task_type_after: self
+                    .acl
+                    .as_ref()
+                    .map_or(TaskType::Frontier, |a| a.task_type()),
+            });
+        }
+        let updates = self.config.demos.bc_updates;
+        if updates > 0 && !self.demos.is_empty() {
+            let losses = self.learner.train(
+                &self.demos,
+                Some((&self.demos, 0.0)),
+                self.config.schedule.batch_size,
+                updates,
+                &mut self.replay_rng,
+            )?;
+            if let Some(last) = records.last_mut() {
+                last.critic_loss = losses.critic;
+                last.actor_loss = losses.actor;
+            }
         }
         Ok(records)
     }

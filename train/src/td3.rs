@@ -10,6 +10,11 @@
 //!   mean), then eq. 4 moves every target towards its network by `tau`.
 //!
 //! Exploration adds N(0, exploration_noise^2) to the actor's output, clipped to [-1, 1].
+//!
+//! Learning from demonstrations (TD3+BC, Fujimoto & Gu 2021): given a mini-batch of
+//! demonstrated transitions (s_d, a_d) and a weight alpha, the actor instead minimises
+//! -lambda mean Q_1(s, pi(s)) + mean (pi(s_d) - a_d)^2 with lambda = alpha / mean |Q_1(s, pi(s))|
+//! (lambda not differentiated). alpha = 0 is plain behaviour cloning (MSE), the warm start.
 
 use crate::nets::{adam, first_row, row, Hidden, Net};
 use crate::replay::Batch;
@@ -171,8 +176,13 @@ impl Td3 {
         Ok(action)
     }
 
-    /// One TD3 update on `batch` (eqs. 1-4).
-    pub fn update(&mut self, batch: &Batch) -> candle_core::Result<Td3Losses> {
+    /// One TD3 update on `batch` (eqs. 1-4); with `bc = Some((demos, alpha))` the delayed actor
+    /// update is TD3+BC's on the demonstrations' mini-batch (module docs; alpha 0: pure MSE).
+    pub fn update(
+        &mut self,
+        batch: &Batch,
+        bc: Option<(&Batch, f64)>,
+    ) -> candle_core::Result<Td3Losses> {
         let c = &self.config;
         // Eq. 1: the smoothed target action and the clipped double-Q target.
         let n = batch.obs.dim(0)?;
@@ -205,7 +215,17 @@ impl Td3 {
         // Eq. 3 and 4, delayed.
         if self.updates.checked_rem(self.config.policy_delay.max(1)) == Some(0) {
             let pi = self.actor.forward(&batch.obs)?.tanh()?;
-            let actor_loss = q(&self.critic1, &batch.obs, &pi)?.mean_all()?.neg()?;
+            let q_pi = q(&self.critic1, &batch.obs, &pi)?;
+            let actor_loss = match bc {
+                None => q_pi.mean_all()?.neg()?,
+                Some((demos, alpha)) => {
+                    let lambda =
+                        alpha / (q_pi.abs()?.mean_all()?.to_scalar::<f32>()? as f64 + 1e-6);
+                    let pi_demo = self.actor.forward(&demos.obs)?.tanh()?;
+                    let bc_loss = (pi_demo - &demos.act)?.sqr()?.mean_all()?;
+                    ((q_pi.mean_all()? * -lambda)? + bc_loss)?
+                }
+            };
             self.actor_opt.backward_step(&actor_loss)?;
             losses.actor = Some(actor_loss.to_scalar::<f32>()?);
             let tau = self.config.tau;
@@ -229,5 +249,112 @@ impl Td3 {
     /// The hyperparameters.
     pub fn config(&self) -> &Td3Config {
         &self.config
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::replay::ReplayBuffer;
+    use rand::Rng;
+
+    /// A demonstrator on a 2-D observation: a = (0.8 x0, -0.5 x1, 0.3).
+    fn demonstrated(obs: &[f32]) -> [f32; 3] {
+        [0.8 * obs[0], -0.5 * obs[1], 0.3]
+    }
+
+    fn demos(seed: u64) -> ReplayBuffer {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut buffer = ReplayBuffer::new(512, 2, 3);
+        for _ in 0..512 {
+            let obs = [
+                rng.random_range(-1.0f32..1.0),
+                rng.random_range(-1.0f32..1.0),
+            ];
+            let next = [
+                rng.random_range(-1.0f32..1.0),
+                rng.random_range(-1.0f32..1.0),
+            ];
+            buffer.push(&obs, &demonstrated(&obs), -1.0, &next, false);
+        }
+        buffer
+    }
+
+    /// Mean squared distance of the deterministic actor from the demonstrator on fixed probes.
+    fn distance(td3: &mut Td3) -> f32 {
+        let probes = [
+            [-0.9f32, 0.4],
+            [-0.3, -0.7],
+            [0.0, 0.0],
+            [0.5, 0.9],
+            [0.8, -0.2],
+        ];
+        let mut sum = 0.0;
+        for p in &probes {
+            let a = td3.act(p, false).unwrap();
+            sum += a
+                .iter()
+                .zip(demonstrated(p))
+                .map(|(a, d)| (a - d).powi(2))
+                .sum::<f32>();
+        }
+        sum / probes.len() as f32
+    }
+
+    /// `updates` updates on the demonstrations with TD3+BC weight `alpha` (None: plain TD3);
+    /// the distance before and after, and the actor's outputs at a probe.
+    fn clone_demos(alpha: Option<f64>, updates: usize, seed: u64) -> (f32, f32, Vec<f32>) {
+        let config = Td3Config {
+            actor_lr: 1e-3,
+            hidden: vec![32, 32],
+            ..Td3Config::default()
+        };
+        let mut td3 = Td3::new(config, 2, 3, seed).unwrap();
+        let buffer = demos(7);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let before = distance(&mut td3);
+        for _ in 0..updates {
+            let batch = buffer.sample(64, &mut rng, &Device::Cpu).unwrap().unwrap();
+            let demo = buffer.sample(64, &mut rng, &Device::Cpu).unwrap().unwrap();
+            td3.update(&batch, alpha.map(|a| (&demo, a))).unwrap();
+        }
+        let after = distance(&mut td3);
+        (before, after, td3.act(&[0.2, -0.4], false).unwrap())
+    }
+
+    #[test]
+    fn behaviour_cloning_moves_the_actor_to_the_demonstrations() {
+        let (before, after, _) = clone_demos(Some(0.0), 600, 1);
+        assert!(
+            after < 0.1 * before && after < 0.01,
+            "before {before}, after {after}"
+        );
+    }
+
+    #[test]
+    fn td3_bc_stays_nearer_the_demonstrations_than_td3() {
+        // The toy's reward says nothing about the action, so plain TD3 follows an arbitrary
+        // critic; TD3+BC's MSE term keeps pulling towards the demonstrated actions.
+        let (_, td3, _) = clone_demos(None, 600, 1);
+        let (_, td3_bc, _) = clone_demos(Some(2.5), 600, 1);
+        let (_, td3_bc_light, _) = clone_demos(Some(0.25), 600, 1);
+        assert!(td3_bc < td3, "TD3+BC {td3_bc}, TD3 {td3}");
+        assert!(
+            td3_bc_light < td3_bc,
+            "less Q weight, nearer: {td3_bc_light} vs {td3_bc}"
+        );
+    }
+
+    #[test]
+    fn learning_from_demonstrations_repeats_bit_for_bit() {
+        let a = clone_demos(Some(2.5), 20, 3);
+        let b = clone_demos(Some(2.5), 20, 3);
+        assert_eq!(a.2, b.2);
+        assert_eq!(a.1.to_bits(), b.1.to_bits());
+        assert_ne!(
+            a.2,
+            clone_demos(Some(2.5), 20, 4).2,
+            "another seed, other weights"
+        );
     }
 }

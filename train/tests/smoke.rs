@@ -2,7 +2,7 @@
 //! budget, and the same seed giving the same trial bit for bit.
 
 use train::learner::Algo;
-use train::run::{Curriculum, EpisodeRecord, Phase, TrainConfig, Trial};
+use train::run::{Curriculum, Demos, EpisodeRecord, Phase, TrainConfig, Trial};
 
 /// Short episodes and few updates, so a debug build runs them in seconds.
 fn tiny(algo: Algo, curriculum: Curriculum) -> TrainConfig {
@@ -123,4 +123,54 @@ fn a_trained_policy_exports_and_flies_the_same_through_the_companion_runtime() {
         }
     }
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn td3_with_demonstrations_runs_and_repeats_bit_for_bit() {
+    // 2 s episodes: the PID does not land in them, so no flight of its becomes a demonstration,
+    // but relabelling makes every training step one, so TD3+BC's updates run; the cloning
+    // itself is tested in `td3`.
+    let mut config = tiny(Algo::Td3, Curriculum::LandAcl);
+    config.demos = Demos {
+        demo_episodes: 2,
+        bc_updates: 4,
+        bc_alpha: 2.5,
+        relabel: true,
+    };
+    let a = run(&config);
+    check(&a, Curriculum::LandAcl);
+    let demos: Vec<_> = a.iter().filter(|r| r.phase == Phase::Demo).collect();
+    assert_eq!(demos.len(), 2);
+    assert!(
+        demos.iter().all(|r| r.steps > 0 && r.episode == 0),
+        "{demos:?}"
+    );
+    assert_ne!(
+        demos[0].task, demos[1].task,
+        "each demonstration draws its task"
+    );
+    let train: Vec<_> = a.iter().filter(|r| r.phase == Phase::Train).collect();
+    assert!(train.iter().all(|r| r.actor_loss.is_finite()), "{train:?}");
+    assert_eq!(format!("{a:?}"), format!("{:?}", run(&config)));
+}
+
+#[test]
+fn demonstrations_are_checked() {
+    for algo in [Algo::Td3, Algo::Sac] {
+        TrainConfig::preset("fast", algo, Curriculum::LandAcl)
+            .unwrap()
+            .validate()
+            .unwrap();
+    }
+    let mut sac = TrainConfig::preset("paper", Algo::Sac, Curriculum::None).unwrap();
+    sac.demos.demo_episodes = 3;
+    sac.demos.bc_updates = 10;
+    assert!(sac.validate().is_err(), "behaviour cloning is TD3's");
+    let mut td3 = TrainConfig::preset("paper", Algo::Td3, Curriculum::None).unwrap();
+    td3.demos.bc_alpha = 2.5;
+    assert!(td3.validate().is_err(), "TD3+BC needs demonstrations");
+    td3.demos.demo_episodes = 3;
+    td3.validate().unwrap();
+    td3.demos.bc_alpha = f64::NAN;
+    assert!(td3.validate().is_err());
 }

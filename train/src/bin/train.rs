@@ -17,7 +17,7 @@ use std::time::Instant;
 use train::land_acl::LandAclConfig;
 use train::learner::{Algo, Schedule};
 use train::report;
-use train::run::{Curriculum, RunError, TrainConfig, Trial, PRESETS};
+use train::run::{Curriculum, Demos, RunError, TrainConfig, Trial, PRESETS};
 use train::sac::SacConfig;
 use train::td3::Td3Config;
 
@@ -78,7 +78,8 @@ fn command(algo: Algo) -> Command {
         Algo::Td3 => Td3Config::augment_args(cmd.next_help_heading("TD3")),
         Algo::Sac => SacConfig::augment_args(cmd.next_help_heading("SAC")),
     };
-    LandAclConfig::augment_args(cmd.next_help_heading("Land-ACL"))
+    let cmd = LandAclConfig::augment_args(cmd.next_help_heading("Land-ACL"));
+    Demos::augment_args(cmd.next_help_heading("Demonstrations (PID baseline)"))
 }
 
 /// Sets `table[key]` to the flag's value for every key of `given` set on the command line.
@@ -165,6 +166,12 @@ fn effective_config(run: &RunArgs, matches: &ArgMatches) -> Result<TrainConfig> 
     override_from_cli(
         section(&mut table, "land_acl"),
         toml::Value::try_from(acl)?,
+        matches,
+    );
+    let demos = Demos::from_arg_matches(matches)?;
+    override_from_cli(
+        section(&mut table, "demos"),
+        toml::Value::try_from(demos)?,
         matches,
     );
     let what = run
