@@ -175,14 +175,15 @@ impl TrainConfig {
                     hidden: vec![64, 64],
                     ..Td3Config::default()
                 },
-                // TD3 starts from the PID's demonstrations, cloned, and keeps TD3+BC's pull
-                // towards them; SAC gets the demonstrations in its replay buffer only.
+                // TD3 starts from the PID's demonstrations, cloned, keeps TD3+BC's pull
+                // towards them and has the PID relabel its flights (the only combination that
+                // landed, README); SAC gets the demonstrations in its replay buffer only.
                 demos: match algo {
                     Algo::Td3 => Demos {
                         demo_episodes: 30,
                         bc_updates: 2_000,
                         bc_alpha: 2.5,
-                        relabel: false,
+                        relabel: true,
                     },
                     Algo::Sac => Demos {
                         demo_episodes: 30,
