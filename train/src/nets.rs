@@ -127,6 +127,11 @@ impl Net {
     }
 }
 
+/// Q(s, a) for a batch: a critic sees [s, a] concatenated (TD3's and SAC's critics).
+pub fn q(critic: &Net, obs: &Tensor, act: &Tensor) -> candle_core::Result<Tensor> {
+    critic.forward(&Tensor::cat(&[obs, act], 1)?)
+}
+
 /// Adam as in the paper (section 4: "the Adam optimizer"): candle's AdamW without weight decay.
 pub fn adam(vars: Vec<Var>, learning_rate: f64) -> candle_core::Result<candle_nn::AdamW> {
     use candle_nn::Optimizer;

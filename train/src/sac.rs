@@ -13,7 +13,7 @@
 //!
 //! The deployed policy is the deterministic one, tanh(mean(s)): `deployed_layers`.
 
-use crate::nets::{adam, first_row, row, Hidden, Net};
+use crate::nets::{adam, first_row, q, row, Hidden, Net};
 use crate::replay::Batch;
 use candle_core::{Device, Tensor, Var};
 use candle_nn::{AdamW, Linear, Optimizer, VarMap};
@@ -104,10 +104,6 @@ pub struct Sac {
     target_entropy: f64,
     rng: ChaCha8Rng,
     updates: usize,
-}
-
-fn q(critic: &Net, obs: &Tensor, act: &Tensor) -> candle_core::Result<Tensor> {
-    critic.forward(&Tensor::cat(&[obs, act], 1)?)
 }
 
 impl Sac {

@@ -16,7 +16,7 @@
 //! -lambda mean Q_1(s, pi(s)) + mean (pi(s_d) - a_d)^2 with lambda = alpha / mean |Q_1(s, pi(s))|
 //! (lambda not differentiated). alpha = 0 is plain behaviour cloning (MSE), the warm start.
 
-use crate::nets::{adam, first_row, row, Hidden, Net};
+use crate::nets::{adam, first_row, q, row, Hidden, Net};
 use crate::replay::Batch;
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, VarMap};
@@ -100,11 +100,6 @@ pub struct Td3 {
     critic_opt: AdamW,
     rng: ChaCha8Rng,
     updates: usize,
-}
-
-/// Q(s, a) for a batch: the critic sees [s, a] concatenated.
-fn q(critic: &Net, obs: &Tensor, act: &Tensor) -> candle_core::Result<Tensor> {
-    critic.forward(&Tensor::cat(&[obs, act], 1)?)
 }
 
 impl Td3 {
