@@ -21,12 +21,13 @@ use lvs::state::StateParams;
 use lvs::{DetectorParams, LandingVisionSystem, MarkerTemplate};
 use mavlink::dialects::common::{MavLandedState, MavMessage};
 use mavlink::MAVLinkV2MessageRaw;
+use mavsign::SigningArgs;
 use serde::Serialize;
 
 use crate::address::MavlinkAddress;
 use crate::camera::{CameraFrame, CameraSource};
 use crate::control::ControlStep;
-use crate::link::{Link, LinkError, Px4Mode, Telemetry, Tlog};
+use crate::link::{Link, LinkCounts, LinkError, Px4Mode, Telemetry, Tlog};
 use crate::offboard::{velocity_setpoint, Offboard};
 use crate::policy::{Contract, Policy};
 use crate::supervisor::{
@@ -94,6 +95,14 @@ pub struct FlyArgs {
     /// Write frames.csv (one row per control period), companion.log and summary.json here.
     #[arg(long, value_name = "DIR")]
     pub log_dir: Option<PathBuf>,
+    /// System ids of the ground stations whose messages are accepted besides the autopilot's
+    /// (comma-separated) [default: 255]; everything else is dropped and counted.
+    #[arg(long, value_name = "SYSID[,SYSID]", value_delimiter = ',')]
+    pub gcs: Option<Vec<u8>>,
+    // With a key, everything sent is signed and every frame received must be correctly signed
+    // and fresh; the rest is dropped and counted (the summary's link.signing).
+    #[command(flatten)]
+    pub signing: SigningArgs,
 }
 
 fn parse_abort_action(text: &str) -> Result<AbortAction, String> {
@@ -136,6 +145,9 @@ impl FlyArgs {
         );
         if let Some(v) = self.heartbeat_timeout_s {
             c.link.heartbeat_timeout_s = v;
+        }
+        if let Some(ids) = &self.gcs {
+            c.link.ground_station_ids = ids.clone();
         }
         c.validate().map_err(|e| anyhow::anyhow!("config: {e}"))?;
         Ok(c)
@@ -187,6 +199,8 @@ pub struct Summary {
     pub armed: Option<bool>,
     pub landed_state: Option<String>,
     pub messages_sent: u64,
+    /// What the link received and dropped (strangers, bad signatures, malformed frames).
+    pub link: LinkCounts,
 }
 
 impl Summary {
@@ -539,6 +553,7 @@ impl Flight {
             armed: t.heartbeat.map(|h| h.armed),
             landed_state: landed_name(&t),
             messages_sent: self.link.sent(),
+            link: self.link.counts(),
         }
     }
 
@@ -779,6 +794,7 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<Summary> {
     let lvs = LandingVisionSystem::new(template, DetectorParams::default(), StateParams::default());
     let address =
         MavlinkAddress::parse(&args.mavlink).map_err(|e| anyhow::anyhow!("--mavlink: {e}"))?;
+    let signing_key = args.signing.key()?;
     let camera = CameraSource::open(&args.camera, contract.control_rate_hz)
         .map_err(|e| anyhow::anyhow!("--camera: {e}"))?;
     let log = match &args.log_dir {
@@ -795,8 +811,14 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<Summary> {
         ),
         None => None,
     };
-    let link = Link::open(&address, config.link, tlog, args.dry_run)
-        .map_err(|e| anyhow::anyhow!("--mavlink: {e}"))?;
+    let link = Link::open(
+        &address,
+        config.link.clone(),
+        tlog,
+        args.dry_run,
+        signing_key,
+    )
+    .map_err(|e| anyhow::anyhow!("--mavlink: {e}"))?;
     phase = Phase::WaitHeartbeat;
     tracing::info!(?phase, "flight state");
     let autopilot = link
@@ -883,12 +905,15 @@ mod tests {
             dry_run_s: None,
             tlog: None,
             log_dir: None,
+            gcs: Some(vec![250, 255]),
+            signing: SigningArgs::default(),
         };
         let c = args.flight_config().unwrap();
         assert_eq!(c.takeoff_alt_m, 4.0);
         assert_eq!(c.marker_lost_hold_s, 1.5, "the flag wins");
         assert_eq!(c.abort_action, AbortAction::Return);
         assert_eq!(c.link.heartbeat_timeout_s, 2.0);
+        assert_eq!(c.link.ground_station_ids, [250, 255]);
         args.marker_lost_abort_s = Some(0.5);
         let e = args.flight_config().unwrap_err().to_string();
         assert!(e.contains("marker_lost_abort_s"), "{e}");

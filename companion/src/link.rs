@@ -2,8 +2,15 @@
 //! onto the autopilot (the first HEARTBEAT from compid 1 with autopilot PX4), keeps a telemetry
 //! cache, watches the autopilot's heartbeat, sends its own HEARTBEAT at 1 Hz as an onboard
 //! controller (compid 191), and sends COMMAND_LONG with an ACK wait and retries. Parts (offboard,
-//! the flight logic) send through it and own no socket. Messages from any other system or
-//! component are logged and dropped. Every frame in and out goes to the tlog, if one is open.
+//! the flight logic) send through it and own no socket. Every frame in and out goes to the tlog,
+//! if one is open (signed frames without their signature, as the MAVLink spec advises).
+//!
+//! Who is heard: with a signing key ([`mavsign`]) everything sent is signed and every received
+//! frame must be correctly signed and fresh. Then only the locked autopilot's messages reach the
+//! telemetry and the command ACKs; messages from a configured ground station (system ids in
+//! [`LinkConfig::ground_station_ids`]) are accepted and logged, but the companion acts on no
+//! command; anything else is dropped. Every drop is counted ([`LinkCounts`]) and logged at
+//! info level for the 1st, 2nd, 4th, 8th... of its kind (the rest at debug level).
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -16,6 +23,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use mavlink::dialects::common::*;
 use mavlink::error::MessageReadError;
 use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader, Message};
+use mavsign::{Signer, SigningCounts, SigningKey, IFLAG_SIGNED};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -31,9 +39,11 @@ const SAFETY_ARMED: u8 = 128;
 const CUSTOM_MODE_ENABLED: f32 = 1.0;
 /// MAV_CMD_COMPONENT_ARM_DISARM param 2 that forces the action.
 const FORCE_MAGIC: f32 = 21196.0;
+/// The signing link id of what the companion sends (its only link).
+pub const SIGNING_LINK_ID: u8 = 0;
 
 /// The link's settings (part of the flight configuration).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LinkConfig {
     /// Our system id: the vehicle's (components of one vehicle share it).
@@ -46,6 +56,9 @@ pub struct LinkConfig {
     pub command_timeout_s: f64,
     /// Tries of a command before giving up (MAVSDK: 3).
     pub command_tries: u32,
+    /// System ids of the ground stations whose messages are accepted (QGroundControl's and
+    /// MAVProxy's 255). Every other system but the autopilot's is dropped.
+    pub ground_station_ids: Vec<u8>,
 }
 
 impl Default for LinkConfig {
@@ -56,6 +69,7 @@ impl Default for LinkConfig {
             heartbeat_timeout_s: 3.0,
             command_timeout_s: 0.5,
             command_tries: 3,
+            ground_station_ids: vec![255],
         }
     }
 }
@@ -223,6 +237,28 @@ impl Tlog {
     }
 }
 
+/// What the link received and dropped so far (the summary's `link`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct LinkCounts {
+    /// Messages from the locked autopilot.
+    pub from_autopilot: u64,
+    /// Messages from a configured ground station (accepted, never acted on).
+    pub from_ground_stations: u64,
+    /// Of those, commands addressed to the companion (or to all).
+    pub ground_station_commands: u64,
+    /// Messages from any other system or component, dropped.
+    pub dropped_foreign: u64,
+    /// Undecodable frames, skipped.
+    pub malformed: u64,
+    /// With a signing key: the verdicts on every received frame (rejected ones are dropped).
+    pub signing: Option<SigningCounts>,
+}
+
+/// Rate limit of the drop logs: the 1st, 2nd, 4th, 8th... drop of a kind is logged at info.
+fn worth_logging(count: u64) -> bool {
+    count.is_power_of_two()
+}
+
 fn unix_us() -> u64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
@@ -237,9 +273,7 @@ struct State {
     /// The newest COMMAND_ACK for each command id since it was last sent.
     acks: Vec<(MavCmd, MavResult)>,
     closed: Option<String>,
-    /// Messages dropped because they came from another system or component.
-    foreign: u64,
-    malformed: u64,
+    counts: LinkCounts,
 }
 
 struct Inner {
@@ -250,7 +284,11 @@ struct Inner {
     state: Mutex<State>,
     changed: Condvar,
     tlog: Mutex<Option<Tlog>>,
-    sequence: Mutex<u8>,
+    /// The sequence number of the next frame, and the signer (it owns the signing timestamps)
+    /// under the same lock, so frames leave in the order of both.
+    sender: Mutex<(u8, Option<Signer>)>,
+    /// With a key: checks every received frame.
+    checker: Option<Mutex<Signer>>,
     stop: AtomicBool,
     started: Instant,
     sent: AtomicU64,
@@ -272,30 +310,32 @@ impl Inner {
     }
 
     fn send(&self, message: &MavMessage) -> Result<(), LinkError> {
-        let mut raw = MAVLinkV2MessageRaw::new();
-        {
-            let mut sequence = self.sequence.lock().unwrap_or_else(|e| e.into_inner());
+        let mut unsigned = MAVLinkV2MessageRaw::new();
+        let raw = {
+            let mut sender = self.sender.lock().unwrap_or_else(|e| e.into_inner());
+            let (sequence, signer) = &mut *sender;
             let header = MavHeader {
                 system_id: u32::from(self.config.system_id),
                 component_id: self.config.component_id,
                 sequence: *sequence,
             };
             *sequence = sequence.wrapping_add(1);
-            raw.serialize_message(header, message);
-        }
-        let raw = MAVLinkMessageRaw::V2(raw);
+            unsigned.serialize_message(header, message);
+            match signer {
+                Some(signer) => signer.sign(header, message, unix_us()),
+                None => unsigned.clone(),
+            }
+        };
         let bytes = self
             .connection
-            .send_raw(&raw)
+            .send_raw(&MAVLinkMessageRaw::V2(raw))
             .map_err(|e| LinkError::Send {
                 message: message.message_name(),
                 reason: e.to_string(),
             })?;
         // 0 bytes: a udpin link that has not heard from anyone yet has nowhere to send.
         if bytes > 0 {
-            if let MAVLinkMessageRaw::V2(frame) = &raw {
-                self.log_frame(frame.raw_bytes());
-            }
+            self.log_frame(unsigned.raw_bytes());
             self.sent.fetch_add(1, Ordering::Relaxed);
         }
         Ok(())
@@ -311,7 +351,7 @@ impl Inner {
                         std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
                     ) => {}
                 Err(MessageReadError::Parse(e)) => {
-                    self.state().malformed += 1;
+                    self.state().counts.malformed += 1;
                     tracing::debug!(error = %e, "undecodable MAVLink frame skipped");
                 }
                 Err(MessageReadError::Io(e)) => {
@@ -324,23 +364,66 @@ impl Inner {
         }
     }
 
-    fn handle(&self, raw: &MAVLinkMessageRaw) {
-        let bytes = match raw {
-            MAVLinkMessageRaw::V1(f) => f.raw_bytes(),
-            MAVLinkMessageRaw::V2(f) => f.raw_bytes(),
+    /// With a key: whether `raw` is correctly signed and fresh; a rejection is logged.
+    fn signature_ok(&self, raw: &MAVLinkMessageRaw) -> bool {
+        let Some(checker) = &self.checker else {
+            return true;
         };
-        self.log_frame(bytes);
+        let mut checker = checker.lock().unwrap_or_else(|e| e.into_inner());
+        let verdict = checker.check(raw, unix_us());
+        if verdict.accepted() {
+            return true;
+        }
+        let rejected = checker.counts.rejected();
+        let source = (raw.system_id(), raw.component_id());
+        if worth_logging(rejected) {
+            tracing::info!(
+                ?source,
+                ?verdict,
+                rejected,
+                "frame rejected by signing: dropped"
+            );
+        } else {
+            tracing::debug!(
+                ?source,
+                ?verdict,
+                rejected,
+                "frame rejected by signing: dropped"
+            );
+        }
+        false
+    }
+
+    fn handle(&self, raw: &MAVLinkMessageRaw) {
+        if !self.signature_ok(raw) {
+            return;
+        }
         let Ok(message) = MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) else {
-            self.state().malformed += 1;
+            self.state().counts.malformed += 1;
             return;
         };
+        match raw {
+            MAVLinkMessageRaw::V1(f) => self.log_frame(f.raw_bytes()),
+            MAVLinkMessageRaw::V2(f) if f.incompatibility_flags() & IFLAG_SIGNED == 0 => {
+                self.log_frame(f.raw_bytes())
+            }
+            MAVLinkMessageRaw::V2(f) => {
+                let mut unsigned = MAVLinkV2MessageRaw::new();
+                let header = MavHeader {
+                    system_id: f.system_id(),
+                    component_id: f.component_id(),
+                    sequence: f.sequence(),
+                };
+                unsigned.serialize_message(header, &message);
+                self.log_frame(unsigned.raw_bytes());
+            }
+        }
         let source = (raw.system_id().min(255) as u8, raw.component_id());
         let mut state = self.state();
-        match state.autopilot {
-            None => match &message {
-                MavMessage::HEARTBEAT(h)
-                    if source.1 == AUTOPILOT_COMPONENT_ID
-                        && h.autopilot == MavAutopilot::MAV_AUTOPILOT_PX4 =>
+        if state.autopilot.is_none() {
+            if let MavMessage::HEARTBEAT(h) = &message {
+                if source.1 == AUTOPILOT_COMPONENT_ID
+                    && h.autopilot == MavAutopilot::MAV_AUTOPILOT_PX4
                 {
                     tracing::info!(
                         system_id = source.0,
@@ -349,29 +432,13 @@ impl Inner {
                     );
                     state.autopilot = Some(source);
                 }
-                _ => {
-                    tracing::debug!(
-                        ?source,
-                        message = message.message_name(),
-                        "not an autopilot heartbeat: dropped"
-                    );
-                    return;
-                }
-            },
-            Some(autopilot) if autopilot != source => {
-                state.foreign += 1;
-                if state.foreign == 1 || state.foreign.is_power_of_two() {
-                    tracing::info!(
-                        ?source,
-                        message = message.message_name(),
-                        dropped = state.foreign,
-                        "message from another system or component dropped"
-                    );
-                }
-                return;
             }
-            Some(_) => {}
         }
+        if state.autopilot != Some(source) {
+            self.from_other(&mut state, source, &message);
+            return;
+        }
+        state.counts.from_autopilot += 1;
         match &message {
             MavMessage::HEARTBEAT(_) => state.last_heartbeat = Some(Instant::now()),
             MavMessage::COMMAND_ACK(ack)
@@ -391,6 +458,63 @@ impl Inner {
         state.telemetry.update(&message);
         drop(state);
         self.changed.notify_all();
+    }
+
+    /// A message from anyone but the locked autopilot: a ground station's is logged (commands
+    /// at info level), anything else is dropped. Before the lock, the autopilot's own other
+    /// messages (compid 1) are dropped uncounted.
+    fn from_other(&self, state: &mut State, source: (u8, u8), message: &MavMessage) {
+        let name = message.message_name();
+        if self.config.ground_station_ids.contains(&source.0) {
+            state.counts.from_ground_stations += 1;
+            let target = match message {
+                MavMessage::COMMAND_LONG(c) => {
+                    Some((c.target_system, c.target_component, c.command))
+                }
+                MavMessage::COMMAND_INT(c) => {
+                    Some((c.target_system, c.target_component, c.command))
+                }
+                _ => None,
+            };
+            if let Some((system, component, command)) = target {
+                let ours = |id, our_id| id == 0 || id == our_id;
+                if ours(system, self.config.system_id) && ours(component, self.config.component_id)
+                {
+                    state.counts.ground_station_commands += 1;
+                    tracing::info!(
+                        ?source,
+                        ?command,
+                        "ground station command: the companion acts on none"
+                    );
+                }
+            }
+            return;
+        }
+        if state.autopilot.is_none() && source.1 == AUTOPILOT_COMPONENT_ID {
+            tracing::debug!(
+                ?source,
+                message = name,
+                "not an autopilot heartbeat: dropped"
+            );
+            return;
+        }
+        state.counts.dropped_foreign += 1;
+        let dropped = state.counts.dropped_foreign;
+        if worth_logging(dropped) {
+            tracing::info!(
+                ?source,
+                message = name,
+                dropped,
+                "message from another system or component dropped"
+            );
+        } else {
+            tracing::debug!(
+                ?source,
+                message = name,
+                dropped,
+                "message from another system or component dropped"
+            );
+        }
     }
 
     fn heartbeat_loop(&self) {
@@ -428,22 +552,27 @@ pub struct Link {
 
 impl Link {
     /// Opens `address`, starts the receive and heartbeat threads. With `read_only` (the dry run)
-    /// every command and setpoint is refused here, whatever the caller does.
+    /// every command and setpoint is refused here, whatever the caller does. With a signing key
+    /// everything sent is signed (link id [`SIGNING_LINK_ID`]) and every frame received must be
+    /// correctly signed and fresh.
     pub fn open(
         address: &MavlinkAddress,
         config: LinkConfig,
         tlog: Option<Tlog>,
         read_only: bool,
+        signing_key: Option<SigningKey>,
     ) -> Result<Arc<Self>, LinkError> {
         let connection = address.open()?;
+        let signer = |key: &SigningKey| Signer::new(key.clone(), SIGNING_LINK_ID, true);
         let inner = Arc::new(Inner {
             connection,
-            config,
             read_only,
             state: Mutex::new(State::default()),
             changed: Condvar::new(),
             tlog: Mutex::new(tlog),
-            sequence: Mutex::new(0),
+            sender: Mutex::new((0, signing_key.as_ref().map(signer))),
+            checker: signing_key.as_ref().map(|k| Mutex::new(signer(k))),
+            config,
             stop: AtomicBool::new(false),
             started: Instant::now(),
             sent: AtomicU64::new(0),
@@ -460,7 +589,7 @@ impl Link {
                 .spawn(move || hb.heartbeat_loop())
                 .map_err(|e| LinkError::Closed(e.to_string()))?,
         ];
-        tracing::info!(%address, ?config, read_only, "MAVLink link open");
+        tracing::info!(%address, config = ?inner.config, read_only, signed = inner.checker.is_some(), "MAVLink link open");
         Ok(Arc::new(Self {
             inner,
             threads: Mutex::new(threads),
@@ -539,10 +668,17 @@ impl Link {
         }
     }
 
-    /// Messages dropped from other systems, and undecodable frames, so far.
-    pub fn dropped(&self) -> (u64, u64) {
-        let state = self.inner.state();
-        (state.foreign, state.malformed)
+    /// What was received and dropped so far.
+    pub fn counts(&self) -> LinkCounts {
+        let signing = self
+            .inner
+            .checker
+            .as_ref()
+            .map(|c| c.lock().unwrap_or_else(|e| e.into_inner()).counts);
+        LinkCounts {
+            signing,
+            ..self.inner.state().counts
+        }
     }
 
     /// Our milliseconds since start (the time_boot_ms of what we send).
@@ -725,6 +861,12 @@ mod tests {
         raw.raw_bytes().to_vec()
     }
 
+    /// A UDP port free a moment ago (for a udpin link to bind).
+    fn free_port() -> u16 {
+        let probe = UdpSocket::bind("127.0.0.1:0").unwrap();
+        probe.local_addr().unwrap().port()
+    }
+
     fn px4_heartbeat(custom_mode: u32, base_mode: u8) -> MavMessage {
         MavMessage::HEARTBEAT(HEARTBEAT_DATA {
             custom_mode,
@@ -758,16 +900,14 @@ mod tests {
     /// ignores another system, answers commands, and its watchdog fires when it goes quiet.
     #[test]
     fn locks_onto_px4_drops_strangers_acks_commands_and_watches_the_heartbeat() {
-        let listen = UdpSocket::bind("127.0.0.1:0").unwrap();
-        let port = listen.local_addr().unwrap().port();
-        drop(listen);
+        let port = free_port();
         let address = MavlinkAddress::parse(&format!("udpin:127.0.0.1:{port}")).unwrap();
         let config = LinkConfig {
             heartbeat_timeout_s: 0.6,
             command_timeout_s: 0.2,
             ..LinkConfig::default()
         };
-        let link = Link::open(&address, config, None, false).unwrap();
+        let link = Link::open(&address, config, None, false, None).unwrap();
         let px4 = UdpSocket::bind("127.0.0.1:0").unwrap();
         px4.set_read_timeout(Some(Duration::from_millis(100)))
             .unwrap();
@@ -805,7 +945,11 @@ mod tests {
             .expect("landed state");
         assert_eq!(t.heartbeat.unwrap().mode, Px4Mode::Hold);
         assert!(!t.heartbeat.unwrap().armed);
-        assert_eq!(link.dropped().0, 1, "the other system's heartbeat");
+        assert_eq!(
+            link.counts().dropped_foreign,
+            1,
+            "the other system's heartbeat"
+        );
         // A command: the fake PX4 answers the second try.
         let responder = std::thread::spawn(move || {
             let mut buf = [0u8; 512];
@@ -855,10 +999,113 @@ mod tests {
         link.close();
     }
 
+    fn extended_sys_state(landed_state: MavLandedState) -> MavMessage {
+        MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+            vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,
+            landed_state,
+        })
+    }
+
+    /// With a key: signed frames of the autopilot are heard; unsigned, wrongly signed and
+    /// replayed ones are dropped and counted; what the link sends is signed with the key. A
+    /// ground station is accepted but not believed, any other system is dropped.
+    #[test]
+    fn with_a_key_only_signed_fresh_frames_are_heard_and_strangers_are_counted() {
+        let key = SigningKey::from_bytes([9; 32]);
+        let port = free_port();
+        let address = MavlinkAddress::parse(&format!("udpin:127.0.0.1:{port}")).unwrap();
+        let config = LinkConfig {
+            ground_station_ids: vec![250],
+            ..LinkConfig::default()
+        };
+        let link = Link::open(&address, config, None, false, Some(key.clone())).unwrap();
+        let px4 = UdpSocket::bind("127.0.0.1:0").unwrap();
+        px4.set_read_timeout(Some(Duration::from_millis(200)))
+            .unwrap();
+        let to = format!("127.0.0.1:{port}");
+        let mut signer = Signer::new(key, 1, false);
+        let mut stranger = Signer::new(SigningKey::from_bytes([8; 32]), 1, false);
+        let signed = |s: &mut Signer, source: (u8, u8), m: &MavMessage| {
+            let header = MavHeader {
+                system_id: u32::from(source.0),
+                component_id: source.1,
+                sequence: 0,
+            };
+            s.sign(header, m, unix_us()).raw_bytes().to_vec()
+        };
+        // Unsigned and wrongly signed heartbeats of a PX4 do not lock the link.
+        px4.send_to(&frame((1, 1), &px4_heartbeat(0x0304_0000, 29)), &to)
+            .unwrap();
+        let wrong = signed(&mut stranger, (1, 1), &px4_heartbeat(0x0304_0000, 29));
+        px4.send_to(&wrong, &to).unwrap();
+        assert!(link.wait_for_autopilot(Duration::from_millis(300)).is_err());
+        let first = signed(&mut signer, (1, 1), &px4_heartbeat(0x0304_0000, 29));
+        px4.send_to(&first, &to).unwrap();
+        assert_eq!(
+            link.wait_for_autopilot(Duration::from_secs(2)).unwrap(),
+            (1, 1)
+        );
+        // A replay of that heartbeat, an unsigned ON_GROUND, a ground station's and a
+        // stranger's correctly signed ON_GROUND: none reaches the telemetry.
+        px4.send_to(&first, &to).unwrap();
+        let on_ground = extended_sys_state(MavLandedState::MAV_LANDED_STATE_ON_GROUND);
+        px4.send_to(&frame((1, 1), &on_ground), &to).unwrap();
+        let gcs = signed(&mut signer, (250, 190), &on_ground);
+        px4.send_to(&gcs, &to).unwrap();
+        let foreign = signed(&mut signer, (42, 1), &on_ground);
+        px4.send_to(&foreign, &to).unwrap();
+        let in_air = extended_sys_state(MavLandedState::MAV_LANDED_STATE_IN_AIR);
+        px4.send_to(&signed(&mut signer, (1, 1), &in_air), &to)
+            .unwrap();
+        let t = link
+            .wait_until(Duration::from_secs(2), |t| t.landed_state.is_some())
+            .unwrap()
+            .expect("the autopilot's landed state");
+        assert_eq!(
+            t.landed_state,
+            Some(MavLandedState::MAV_LANDED_STATE_IN_AIR)
+        );
+        let counts = link.counts();
+        let signing = counts.signing.expect("signing counts");
+        assert_eq!(
+            (
+                signing.accepted,
+                signing.unsigned_rejected,
+                signing.bad_signature,
+                signing.replayed
+            ),
+            (4, 2, 1, 1),
+            "{counts:?}"
+        );
+        assert_eq!(
+            (
+                counts.from_autopilot,
+                counts.from_ground_stations,
+                counts.dropped_foreign
+            ),
+            (2, 1, 1)
+        );
+        // What the link sends (its heartbeat) verifies with the key.
+        let mut buf = [0u8; 512];
+        let deadline = Instant::now() + Duration::from_secs(3);
+        let n = loop {
+            match px4.recv_from(&mut buf) {
+                Ok((n, _)) => break n,
+                Err(_) => assert!(Instant::now() < deadline, "no heartbeat from the link"),
+            }
+        };
+        let raw = mavlink::MavlinkReader::new(&buf[..n])
+            .read_any_raw_message::<MavMessage>()
+            .unwrap();
+        let mut checker = Signer::new(SigningKey::from_bytes([9; 32]), 1, true);
+        assert_eq!(checker.check(&raw, unix_us()), mavsign::Verdict::Accepted);
+        link.close();
+    }
+
     #[test]
     fn a_read_only_link_refuses_commands_and_setpoints() {
         let address = MavlinkAddress::parse("udpin:127.0.0.1:0").unwrap();
-        let link = Link::open(&address, LinkConfig::default(), None, true).unwrap();
+        let link = Link::open(&address, LinkConfig::default(), None, true, None).unwrap();
         assert!(matches!(link.arm(), Err(LinkError::DryRun(_))));
         assert!(link
             .send_setpoint(SET_POSITION_TARGET_LOCAL_NED_DATA::DEFAULT)

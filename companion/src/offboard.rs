@@ -190,7 +190,7 @@ mod tests {
     #[test]
     fn start_without_a_setpoint_is_refused() {
         let address = MavlinkAddress::parse("udpin:127.0.0.1:0").unwrap();
-        let link = Link::open(&address, LinkConfig::default(), None, false).unwrap();
+        let link = Link::open(&address, LinkConfig::default(), None, false, None).unwrap();
         let offboard = Offboard::new(Arc::clone(&link));
         assert!(matches!(
             offboard.start(Duration::from_millis(10)),

@@ -7,6 +7,5 @@ pub mod camera;
 pub mod link;
 pub mod params;
 pub mod server;
-pub mod signing;
 pub mod telemetry;
 pub mod world;

@@ -5,7 +5,7 @@
 //! without their signature, as the MAVLink spec asks.
 //!
 //! With a [`Signer`] the link signs every frame it sends and checks every frame it receives
-//! (`crate::signing`). With [`LinkFaults`] it drops datagrams at random (seeded) and delays them
+//! (`mavsign`). With [`LinkFaults`] it drops datagrams at random (seeded) and delays them
 //! in both directions by a fixed wall-clock latency, as `tc netem` would between PX4 SITL and
 //! its peer.
 
@@ -23,7 +23,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::signing::{Signer, Verdict};
+use mavsign::{Signer, Verdict, IFLAG_SIGNED};
 
 /// A decoded frame and who sent it.
 #[derive(Debug, Clone)]
@@ -254,7 +254,9 @@ impl Link {
                 }
                 if let Some(t) = tlog.as_deref_mut() {
                     match &raw {
-                        MAVLinkMessageRaw::V2(f) if f.incompatibility_flags() & 1 != 0 => {
+                        MAVLinkMessageRaw::V2(f)
+                            if f.incompatibility_flags() & IFLAG_SIGNED != 0 =>
+                        {
                             t.write(unix_us, unsigned_frame(header, &message).raw_bytes())?
                         }
                         MAVLinkMessageRaw::V2(f) => t.write(unix_us, f.raw_bytes())?,
@@ -545,7 +547,7 @@ mod tests {
 
     #[test]
     fn a_signing_link_signs_what_it_sends_and_drops_what_fails_the_check() {
-        use crate::signing::{Signer, SigningKey};
+        use mavsign::{Signer, SigningKey};
         let key = SigningKey::from_bytes([3; 32]);
         let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
         let mut link = Link::bind(
@@ -606,7 +608,7 @@ mod tests {
 
     #[test]
     fn the_tlog_holds_signed_frames_without_their_signature() {
-        use crate::signing::{Signer, SigningKey};
+        use mavsign::{Signer, SigningKey};
         let path = std::env::temp_dir().join(format!("sitl-signed-{}.tlog", std::process::id()));
         let mut tlog = Tlog::create(&path).unwrap();
         let sink = UdpSocket::bind("127.0.0.1:0").unwrap();

@@ -6,11 +6,11 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Parser;
+use mavsign::SigningArgs;
 use sitl::camera::CameraParams;
 use sitl::link::LinkFaults;
 use sitl::params::Params;
 use sitl::server::{CameraConfig, CameraFaults, Config, Server, SigningConfig};
-use sitl::signing::SigningKey;
 use sitl::telemetry::Home;
 use sitl::world::{EstimateNoise, Scenario, WorldParams};
 
@@ -86,14 +86,10 @@ struct Cli {
     /// Also write every camera frame to DIR as frame_<sequence>.png (DIR is created).
     #[arg(long, value_name = "DIR")]
     save_frames: Option<PathBuf>,
-    /// MAVLink 2 signing: FILE holds the 32-byte secret as 64 hex digits. Everything sent is
-    /// signed (link id 0 on the GCS link, 1 onboard); wrongly signed and replayed frames are
-    /// dropped and counted.
-    #[arg(long, value_name = "FILE", conflicts_with = "signing_passphrase")]
-    signing_key: Option<PathBuf>,
-    /// MAVLink 2 signing with key = SHA-256 of TEXT, as MAVProxy's `signing setup TEXT`.
-    #[arg(long, value_name = "TEXT")]
-    signing_passphrase: Option<String>,
+    // With a key, everything sent is signed (link id 0 on the GCS link, 1 onboard); wrongly
+    // signed and replayed frames are dropped and counted.
+    #[command(flatten)]
+    signing: SigningArgs,
     /// Also drop (and count) unsigned frames, MAVLink 1 included. Needs a signing key.
     #[arg(long)]
     require_signing: bool,
@@ -127,16 +123,12 @@ fn probability(name: &str, p: f64) -> anyhow::Result<f64> {
 }
 
 fn signing_config(cli: &Cli) -> anyhow::Result<Option<SigningConfig>> {
-    let key = match (&cli.signing_key, &cli.signing_passphrase) {
-        (Some(path), _) => SigningKey::load(path)?,
-        (None, Some(text)) => SigningKey::from_passphrase(text),
-        (None, None) => {
-            anyhow::ensure!(
-                !cli.require_signing,
-                "--require-signing needs --signing-key FILE or --signing-passphrase TEXT"
-            );
-            return Ok(None);
-        }
+    let Some(key) = cli.signing.key()? else {
+        anyhow::ensure!(
+            !cli.require_signing,
+            "--require-signing needs --signing-key FILE or --signing-passphrase TEXT"
+        );
+        return Ok(None);
     };
     Ok(Some(SigningConfig {
         key,

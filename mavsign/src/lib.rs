@@ -1,5 +1,8 @@
 //! MAVLink 2 message signing (<https://mavlink.io/en/guide/message_signing.html>) for one link:
-//! the 32-byte secret, signing what the link sends and checking what it receives. The SHA-256
+//! the 32-byte secret (from a key file or a passphrase, [`SigningArgs`] being the command-line
+//! flags both binaries take), signing what the link sends and checking what it receives.
+//! `sitl` and the companion share it: neither may link the other (DESIGN.md), and the two sides
+//! of one protocol must not drift apart. The SHA-256
 //! signature itself is rust-mavlink's (`MAVLinkV2MessageRaw::calculate_signature`); this module
 //! owns the timestamps and the verdicts, so each kind of rejection is counted. No clock: the
 //! caller passes the Unix time.
@@ -31,7 +34,7 @@ const EPOCH_UNIX_S: u64 = 1_420_070_400;
 /// A new stream may start at most this far behind the local timestamp: one minute in 10 µs units.
 const NEW_STREAM_MAX_AGE: u64 = 6_000_000;
 /// MAVLink 2 incompatibility flag: the frame carries a signature.
-const IFLAG_SIGNED: u8 = 0x01;
+pub const IFLAG_SIGNED: u8 = 0x01;
 
 /// Why a key could not be read.
 #[derive(Debug, Error)]
@@ -91,6 +94,28 @@ impl SigningKey {
             path: path.to_owned(),
             why,
         })
+    }
+}
+
+/// The key flags of `sitl` and `companion`: `--signing-key FILE | --signing-passphrase TEXT`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct SigningArgs {
+    /// MAVLink 2 signing: FILE holds the 32-byte secret as 64 hex digits.
+    #[arg(long, value_name = "FILE", conflicts_with = "signing_passphrase")]
+    pub signing_key: Option<PathBuf>,
+    /// MAVLink 2 signing with key = SHA-256 of TEXT, as MAVProxy's `signing setup TEXT`.
+    #[arg(long, value_name = "TEXT")]
+    pub signing_passphrase: Option<String>,
+}
+
+impl SigningArgs {
+    /// The key the flags give; None without either flag.
+    pub fn key(&self) -> Result<Option<SigningKey>, SigningError> {
+        match (&self.signing_key, &self.signing_passphrase) {
+            (Some(path), _) => SigningKey::load(path).map(Some),
+            (None, Some(text)) => Ok(Some(SigningKey::from_passphrase(text))),
+            (None, None) => Ok(None),
+        }
     }
 }
 
