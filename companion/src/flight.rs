@@ -21,7 +21,7 @@ use lvs::state::StateParams;
 use lvs::{DetectorParams, LandingVisionSystem, MarkerTemplate};
 use mavlink::dialects::common::{MavLandedState, MavMessage};
 use mavlink::MAVLinkV2MessageRaw;
-use mavsign::SigningArgs;
+use mavwire::signing::SigningArgs;
 use serde::Serialize;
 
 use crate::address::MavlinkAddress;

@@ -5,16 +5,13 @@
 //! the flight logic) send through it and own no socket. Every frame in and out goes to the tlog,
 //! if one is open (signed frames without their signature, as the MAVLink spec advises).
 //!
-//! Who is heard: with a signing key ([`mavsign`]) everything sent is signed and every received
+//! Who is heard: with a signing key ([`mavwire::signing`]) everything sent is signed and every received
 //! frame must be correctly signed and fresh. Then only the locked autopilot's messages reach the
 //! telemetry and the command ACKs; messages from a configured ground station (system ids in
 //! [`LinkConfig::ground_station_ids`]) are accepted and logged, but the companion acts on no
 //! command; anything else is dropped. Every drop is counted ([`LinkCounts`]) and logged at
 //! info level for the 1st, 2nd, 4th, 8th... of its kind (the rest at debug level).
 
-use std::fs::File;
-use std::io::{BufWriter, Write};
-use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
@@ -23,7 +20,8 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use mavlink::dialects::common::*;
 use mavlink::error::MessageReadError;
 use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader, Message};
-use mavsign::{Signer, SigningCounts, SigningKey, IFLAG_SIGNED};
+use mavwire::signing::{Signer, SigningCounts, SigningKey, IFLAG_SIGNED};
+pub use mavwire::tlog::Tlog;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -211,29 +209,6 @@ impl Telemetry {
             }
             _ => {}
         }
-    }
-}
-
-/// A telemetry log: each frame prefixed by its 64-bit big-endian Unix time in microseconds (the
-/// format pymavlink, MAVProxy and QGroundControl read).
-pub struct Tlog {
-    out: BufWriter<File>,
-}
-
-impl Tlog {
-    pub fn create(path: &Path) -> std::io::Result<Self> {
-        Ok(Self {
-            out: BufWriter::new(File::create(path)?),
-        })
-    }
-
-    pub fn write(&mut self, unix_us: u64, frame: &[u8]) -> std::io::Result<()> {
-        self.out.write_all(&unix_us.to_be_bytes())?;
-        self.out.write_all(frame)
-    }
-
-    pub fn flush(&mut self) -> std::io::Result<()> {
-        self.out.flush()
     }
 }
 
@@ -1098,7 +1073,10 @@ mod tests {
             .read_any_raw_message::<MavMessage>()
             .unwrap();
         let mut checker = Signer::new(SigningKey::from_bytes([9; 32]), 1, true);
-        assert_eq!(checker.check(&raw, unix_us()), mavsign::Verdict::Accepted);
+        assert_eq!(
+            checker.check(&raw, unix_us()),
+            mavwire::signing::Verdict::Accepted
+        );
         link.close();
     }
 

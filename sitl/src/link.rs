@@ -5,25 +5,24 @@
 //! without their signature, as the MAVLink spec asks.
 //!
 //! With a [`Signer`] the link signs every frame it sends and checks every frame it receives
-//! (`mavsign`). With [`LinkFaults`] it drops datagrams at random (seeded) and delays them
+//! (`mavwire::signing`). With [`LinkFaults`] it drops datagrams at random (seeded) and delays them
 //! in both directions by a fixed wall-clock latency, as `tc netem` would between PX4 SITL and
 //! its peer.
 
 use std::collections::{HashMap, VecDeque};
-use std::fs::File;
-use std::io::{self, BufWriter, Write};
+use std::io;
 use std::net::{SocketAddr, UdpSocket};
-use std::path::Path;
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::MavMessage;
-use mavlink::MavlinkReader;
-use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader, Message};
+use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use mavsign::{Signer, Verdict, IFLAG_SIGNED};
+use mavwire::datagram::decode;
+use mavwire::signing::{Signer, Verdict, IFLAG_SIGNED};
+pub use mavwire::tlog::Tlog;
 
 /// A decoded frame and who sent it.
 #[derive(Debug, Clone)]
@@ -31,59 +30,6 @@ pub struct Received {
     pub header: MavHeader,
     pub message: MavMessage,
     pub from: SocketAddr,
-}
-
-/// Frames of one datagram, decoded, each with its raw frame; `malformed` counts bytes that were
-/// no valid frame and frames that failed to decode.
-#[derive(Default)]
-pub struct Decoded {
-    pub frames: Vec<(MavHeader, MavMessage, MAVLinkMessageRaw)>,
-    pub malformed: usize,
-}
-
-/// Decodes every MAVLink 1 or 2 frame in one datagram. Never panics on any input.
-pub fn decode_datagram(bytes: &[u8]) -> Decoded {
-    let mut decoded = Decoded::default();
-    let mut reader = MavlinkReader::new(bytes);
-    // Stops at the end of the datagram (an I/O error from the slice).
-    while let Ok(raw) = reader.read_any_raw_message::<MavMessage>() {
-        let header = MavHeader {
-            system_id: raw.system_id(),
-            component_id: raw.component_id(),
-            sequence: raw.sequence(),
-        };
-        match MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) {
-            Ok(message) => decoded.frames.push((header, message, raw)),
-            Err(_) => decoded.malformed += 1,
-        }
-    }
-    if decoded.frames.is_empty() && decoded.malformed == 0 && !bytes.is_empty() {
-        decoded.malformed += 1;
-    }
-    decoded
-}
-
-/// A telemetry log: each frame prefixed by its 64-bit big-endian Unix time in microseconds, as
-/// pymavlink's and QGroundControl's tlog readers expect.
-pub struct Tlog {
-    out: BufWriter<File>,
-}
-
-impl Tlog {
-    pub fn create(path: &Path) -> io::Result<Self> {
-        Ok(Self {
-            out: BufWriter::new(File::create(path)?),
-        })
-    }
-
-    pub fn write(&mut self, unix_us: u64, frame: &[u8]) -> io::Result<()> {
-        self.out.write_all(&unix_us.to_be_bytes())?;
-        self.out.write_all(frame)
-    }
-
-    pub fn flush(&mut self) -> io::Result<()> {
-        self.out.flush()
-    }
 }
 
 /// Faults a link injects into its own traffic.
@@ -237,7 +183,7 @@ impl Link {
             let Some((_, datagram, from)) = self.inbound.pop_front() else {
                 break;
             };
-            let decoded = decode_datagram(&datagram);
+            let decoded = decode(&datagram);
             self.malformed += decoded.malformed as u64;
             for (header, message, raw) in decoded.frames {
                 if let Some(signer) = self.signer.as_mut() {
@@ -366,8 +312,8 @@ fn log_rejection(
 #[allow(deprecated)] // BODY_NED and PING: what PX4 speaks
 mod tests {
     use super::*;
-    use mavlink::dialects::common::{HEARTBEAT_DATA, PING_DATA};
-    use mavlink::MAVLinkV1MessageRaw;
+    use mavlink::dialects::common::HEARTBEAT_DATA;
+    use mavlink::MavlinkReader;
 
     fn v2_frame(message: &MavMessage) -> Vec<u8> {
         let mut f = MAVLinkV2MessageRaw::new();
@@ -380,57 +326,6 @@ mod tests {
             message,
         );
         f.raw_bytes().to_vec()
-    }
-
-    #[test]
-    fn decodes_v1_and_v2_and_several_frames_per_datagram() {
-        let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA::DEFAULT);
-        let ping = MavMessage::PING(PING_DATA {
-            seq: 3,
-            ..PING_DATA::DEFAULT
-        });
-        let mut v1 = MAVLinkV1MessageRaw::new();
-        v1.serialize_message(
-            MavHeader {
-                system_id: 255,
-                component_id: 0,
-                sequence: 1,
-            },
-            &ping,
-        );
-        let mut datagram = v2_frame(&hb);
-        datagram.extend_from_slice(v1.raw_bytes());
-        let d = decode_datagram(&datagram);
-        assert_eq!(d.malformed, 0);
-        assert_eq!(d.frames.len(), 2);
-        assert_eq!(d.frames[0].0.sequence, 7);
-        assert!(matches!(
-            d.frames[1].1,
-            MavMessage::PING(PING_DATA { seq: 3, .. })
-        ));
-    }
-
-    #[test]
-    fn malformed_truncated_and_random_datagrams_decode_to_nothing_without_panic() {
-        let good = v2_frame(&MavMessage::HEARTBEAT(HEARTBEAT_DATA::DEFAULT));
-        let mut corrupt = good.clone();
-        corrupt[12] ^= 0xFF;
-        let cases: Vec<Vec<u8>> = vec![
-            vec![],
-            vec![0xFD],
-            good[..good.len() - 3].to_vec(),
-            corrupt,
-            (0..=255u8).cycle().take(3000).collect(),
-            vec![0xFD; 600],
-        ];
-        for case in cases {
-            let d = decode_datagram(&case);
-            assert!(
-                d.frames.is_empty(),
-                "{} bytes decoded to a frame",
-                case.len()
-            );
-        }
     }
 
     #[test]
@@ -469,7 +364,7 @@ mod tests {
             .unwrap();
         let (n, from) = client.recv_from(&mut buf).unwrap();
         assert_eq!(from, link_addr);
-        let d = decode_datagram(&buf[..n]);
+        let d = decode(&buf[..n]);
         assert_eq!(d.frames[0].0.sequence, 1, "sequence counts per source");
     }
 
@@ -497,7 +392,7 @@ mod tests {
         let mut got = Vec::new();
         std::thread::sleep(Duration::from_millis(50));
         while let Ok(len) = sink.recv(&mut buf) {
-            got.push(decode_datagram(&buf[..len]).frames[0].0.sequence);
+            got.push(decode(&buf[..len]).frames[0].0.sequence);
         }
         if !link.outbound.is_empty() {
             assert!(got.is_empty(), "held back until due");
@@ -547,7 +442,7 @@ mod tests {
 
     #[test]
     fn a_signing_link_signs_what_it_sends_and_drops_what_fails_the_check() {
-        use mavsign::{Signer, SigningKey};
+        use mavwire::signing::{Signer, SigningKey};
         let key = SigningKey::from_bytes([3; 32]);
         let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
         let mut link = Link::bind(
@@ -608,7 +503,7 @@ mod tests {
 
     #[test]
     fn the_tlog_holds_signed_frames_without_their_signature() {
-        use mavsign::{Signer, SigningKey};
+        use mavwire::signing::{Signer, SigningKey};
         let path = std::env::temp_dir().join(format!("sitl-signed-{}.tlog", std::process::id()));
         let mut tlog = Tlog::create(&path).unwrap();
         let sink = UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -633,7 +528,7 @@ mod tests {
         let _ = std::fs::remove_file(&path);
         let frame = &bytes[8..];
         assert_eq!(frame[2] & 1, 0, "no signed flag");
-        let d = decode_datagram(frame);
+        let d = decode(frame);
         assert_eq!((d.frames.len(), d.malformed), (1, 0));
         assert_eq!(
             frame.len(),

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::Parser;
-use mavsign::SigningArgs;
+use mavwire::signing::SigningArgs;
 use sitl::camera::CameraParams;
 use sitl::link::LinkFaults;
 use sitl::params::Params;

@@ -20,7 +20,7 @@ use crate::link::{Link, LinkFaults, LinkStats, Received, Tlog};
 use crate::params::{Param, Params};
 use crate::telemetry::{self, Home, Schedule, Snapshot};
 use crate::world::{ControlParams, EpisodeEnd, Scenario, World, WorldParams};
-use mavsign::{Signer, SigningKey};
+use mavwire::signing::{Signer, SigningKey};
 
 /// PX4 SITL's MAVLink ids for the vehicle (instance 0), and the UGV's system id.
 const SYSTEM_ID: u8 = 1;

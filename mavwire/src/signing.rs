@@ -1,8 +1,6 @@
 //! MAVLink 2 message signing (<https://mavlink.io/en/guide/message_signing.html>) for one link:
 //! the 32-byte secret (from a key file or a passphrase, [`SigningArgs`] being the command-line
-//! flags both binaries take), signing what the link sends and checking what it receives.
-//! `sitl` and the companion share it: neither may link the other (DESIGN.md), and the two sides
-//! of one protocol must not drift apart. The SHA-256
+//! flags both binaries take), signing what the link sends and checking what it receives. The SHA-256
 //! signature itself is rust-mavlink's (`MAVLinkV2MessageRaw::calculate_signature`); this module
 //! owns the timestamps and the verdicts, so each kind of rejection is counted. No clock: the
 //! caller passes the Unix time.
