@@ -96,7 +96,7 @@ def test_a_keyed_companion_flies_a_signing_sitl_and_ignores_unsigned_and_wrongly
     assert "frame rejected by signing" in c.stderr()
 
 
-def test_a_companion_with_another_key_hears_no_autopilot_and_says_so(start_sitl, start_companion, tmp_path,
+def test_a_companion_with_another_key_hears_no_autopilot_says_so_and_sends_nothing(start_sitl, start_companion, tmp_path,
                                                                      hover_policy):  # noqa: F811
     config = tmp_path / "flight.toml"
     config.write_text("heartbeat_wait_s = 3.0\n")
@@ -107,14 +107,9 @@ def test_a_companion_with_another_key_hears_no_autopilot_and_says_so(start_sitl,
     assert rc != 0 and summary is None, "no flight, no summary"
     log = c.stderr()
     assert "no PX4 autopilot heartbeat" in log and "frame rejected by signing" in log, log[-3000:]
-    counts = {}
-    deadline = time.monotonic() + wall(4)
-    while time.monotonic() < deadline and not counts.get("bad_signature"):
-        lines = [line for line in s.log_lines("signing counts") if 'link="onboard"' in line]
-        counts = {k: int(v) for k, v in re.findall(r"(\w+)=(\d+)", lines[-1])} if lines else {}
-        time.sleep(0.1)
-    assert counts.get("bad_signature", 0) >= 1, "sitl dropped the companion's wrongly signed heartbeats"
-    assert counts["accepted"] == 0
+    # It never locked onto sitl, so it sent sitl nothing (as MAVSDK, silent until its autopilot
+    # is heard): sitl's onboard link has no partner.
+    assert not [line for line in s.log_lines("partner locked") if 'link="onboard"' in line]
 
 
 def test_a_bad_signing_key_file_is_one_error_line(start_companion, tmp_path, hover_policy):  # noqa: F811
@@ -138,22 +133,25 @@ def stranger_frames(mav):
     ]
 
 
-def test_strangers_do_not_change_what_the_companion_does_and_are_counted(start_sitl, start_companion, tmp_path,
+def test_strangers_and_spoofers_do_not_change_what_the_companion_does_and_are_counted(start_sitl, start_companion, tmp_path,
                                                                        hover_policy):  # noqa: F811
     stranger_mav = mavutil.mavlink.MAVLink(None, srcSystem=42, srcComponent=1)
     gcs_mav = mavutil.mavlink.MAVLink(None, srcSystem=250, srcComponent=190)
     s, c = hover_flight(start_sitl, start_companion, tmp_path, hover_policy, companion_args=("--gcs", "250"))
     port = 14540 + s.instance
     stranger = Stranger(c, port, lambda: stranger_frames(stranger_mav))
+    # The autopilot's own ids (1/1) from another address: a spoof, not the autopilot.
+    spoof_mav = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    spoofer = Stranger(c, port, lambda: stranger_frames(spoof_mav))
     # The configured ground station says ON_GROUND too, and commands the companion: heard, not believed.
     gcs = Stranger(c, port, lambda: stranger_frames(gcs_mav)[2:])
     rc, summary = c.wait(wall(90))
-    sent, gcs_sent = stranger.wait(), gcs.wait()
+    sent, gcs_sent = stranger.wait() + spoofer.wait(), gcs.wait()
     assert summary is not None, c.stderr()[-3000:]
     assert summary["outcome"] == "flight_timeout", (summary, c.stderr()[-3000:])
     assert summary["armed"] is True, "nobody disarmed it (sitl disarms after the Land it is handed to)"
     link = summary["link"]
-    assert sent == 4 * Stranger.ROUNDS and link["dropped_foreign"] == sent, (link, sent)
+    assert sent == 2 * 4 * Stranger.ROUNDS and link["dropped_foreign"] == sent, (link, sent)
     assert link["from_ground_stations"] == gcs_sent and link["ground_station_commands"] == gcs_sent // 2, link
     assert link["signing"] is None
     log = c.stderr()

@@ -1,19 +1,22 @@
 //! MAVLink connection strings, chosen by a prefix as rust-mavlink, MAVSDK and pymavlink do, and
-//! opened with rust-mavlink's own transports (MAVLink 2).
+//! opened with rust-mavlink's own transports (MAVLink 2), except `udpin:` (below).
 //!
 //! | string | what it does |
 //! |---|---|
-//! | `udp:HOST:PORT`, `udpin:HOST:PORT` | binds HOST:PORT and answers the last sender (PX4 SITL's 14540, as MAVSDK's `udpin://` and pymavlink's `udp:`); silent until the first datagram arrives |
+//! | `udp:HOST:PORT`, `udpin:HOST:PORT` | binds HOST:PORT (PX4 SITL's 14540, as MAVSDK's `udpin://` and pymavlink's `udp:`) and parses datagrams from anyone; sends only to the address the link locks onto (the autopilot's, [`UdpIn::lock`]), nothing before |
 //! | `udpout:HOST:PORT` | sends to HOST:PORT from an ephemeral port |
 //! | `tcpin:HOST:PORT` | listens and serves the first client |
 //! | `tcpout:HOST:PORT` | connects to HOST:PORT |
 //! | `serial:DEVICE:BAUD` | a serial port (e.g. `serial:/dev/ttyAMA0:921600`) |
 
 use std::fmt;
+use std::io;
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::Mutex;
 use std::time::Duration;
 
 use mavlink::dialects::common::MavMessage;
-use mavlink::{Connectable, MavConnection, MavlinkVersion};
+use mavlink::{Connectable, MAVLinkV2MessageRaw, MavConnection, MavlinkVersion};
 use thiserror::Error;
 
 /// A parsed connection string.
@@ -50,7 +53,71 @@ pub enum AddressError {
 }
 
 /// A connection that any thread may use: one receiver and any number of senders.
-pub type Connection = Box<dyn MavConnection<MavMessage> + Send + Sync>;
+pub enum Connection {
+    /// `udpin:` on our own socket. rust-mavlink's udpin answers whoever sent last, so any
+    /// stranger's datagram would redirect the setpoints; PX4 SITL's links lock onto one peer.
+    UdpIn(UdpIn),
+    /// Every other scheme on rust-mavlink's transport.
+    Transport(Box<dyn MavConnection<MavMessage> + Send + Sync>),
+}
+
+impl Connection {
+    /// Sends one frame; 0 bytes when there is nowhere to send yet.
+    pub fn send(&self, frame: &MAVLinkV2MessageRaw) -> Result<usize, String> {
+        match self {
+            Self::UdpIn(u) => u.send(frame.raw_bytes()).map_err(|e| e.to_string()),
+            Self::Transport(t) => t
+                .send_raw(&mavlink::MAVLinkMessageRaw::V2(frame.clone()))
+                .map_err(|e| e.to_string()),
+        }
+    }
+}
+
+/// A bound UDP socket that sends to one peer once it is locked.
+pub struct UdpIn {
+    socket: UdpSocket,
+    peer: Mutex<Option<SocketAddr>>,
+}
+
+impl UdpIn {
+    /// The largest datagram a receive takes (UDP's maximum payload).
+    pub const MAX_DATAGRAM_BYTES: usize = 65_507;
+
+    fn bind(address: &str) -> io::Result<Self> {
+        let socket = UdpSocket::bind(address)?;
+        socket.set_read_timeout(Some(RECEIVE_TIMEOUT))?;
+        Ok(Self {
+            socket,
+            peer: Mutex::new(None),
+        })
+    }
+
+    /// One datagram and its sender (a timeout is `WouldBlock` or `TimedOut`).
+    pub fn recv(&self, buffer: &mut [u8]) -> io::Result<(usize, SocketAddr)> {
+        self.socket.recv_from(buffer)
+    }
+
+    /// From now on, send only to `peer`.
+    pub fn lock(&self, peer: SocketAddr) {
+        *self.peer.lock().unwrap_or_else(|e| e.into_inner()) = Some(peer);
+    }
+
+    /// The locked peer.
+    pub fn peer(&self) -> Option<SocketAddr> {
+        *self.peer.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn send(&self, bytes: &[u8]) -> io::Result<usize> {
+        match self.peer() {
+            Some(peer) => match self.socket.send_to(bytes, peer) {
+                // The peer's port is closed for now (ICMP unreachable): as PX4, keep going.
+                Err(e) if e.kind() == io::ErrorKind::ConnectionRefused => Ok(0),
+                other => other,
+            },
+            None => Ok(0),
+        }
+    }
+}
 
 /// How long a receive waits before it gives its thread a chance to stop (UDP only: rust-mavlink's
 /// TCP and serial transports block, and their threads end with the process).
@@ -93,21 +160,16 @@ impl MavlinkAddress {
         }
     }
 
-    /// Opens the connection with rust-mavlink's transport, speaking MAVLink 2 and parsing v1
-    /// and v2 (PX4 parses both).
+    /// Opens the connection (rust-mavlink's transport but for `udpin:`), speaking MAVLink 2
+    /// and parsing v1 and v2 (PX4 parses both).
     pub fn open(&self) -> Result<Connection, AddressError> {
         use mavlink::{SerialConfig, TcpConfig, TcpMode, UdpConfig, UdpMode};
         let open_error = |source| AddressError::Open {
             address: self.to_string(),
             source,
         };
-        let mut connection: Connection = match self {
-            Self::UdpIn(a) => Box::new(
-                UdpConfig::new(a.clone(), UdpMode::Udpin)
-                    .read_timeout(RECEIVE_TIMEOUT)
-                    .connect::<MavMessage>()
-                    .map_err(open_error)?,
-            ),
+        let mut connection: Box<dyn MavConnection<MavMessage> + Send + Sync> = match self {
+            Self::UdpIn(a) => return Ok(Connection::UdpIn(UdpIn::bind(a).map_err(open_error)?)),
             Self::UdpOut(a) => Box::new(
                 UdpConfig::new(a.clone(), UdpMode::Udpout)
                     .read_timeout(RECEIVE_TIMEOUT)
@@ -134,7 +196,7 @@ impl MavlinkAddress {
         };
         connection.set_protocol_version(MavlinkVersion::V2);
         connection.set_allow_recv_any_version(true);
-        Ok(connection)
+        Ok(Connection::Transport(connection))
     }
 }
 

@@ -12,6 +12,7 @@
 //! command; anything else is dropped. Every drop is counted ([`LinkCounts`]) and logged at
 //! info level for the 1st, 2nd, 4th, 8th... of its kind (the rest at debug level).
 
+use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
@@ -20,12 +21,13 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use mavlink::dialects::common::*;
 use mavlink::error::MessageReadError;
 use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader, Message};
+use mavwire::datagram::decode;
 use mavwire::signing::{Signer, SigningCounts, SigningKey, IFLAG_SIGNED};
 pub use mavwire::tlog::Tlog;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::address::{Connection, MavlinkAddress};
+use crate::address::{Connection, MavlinkAddress, UdpIn};
 
 /// MAV_COMP_ID_AUTOPILOT1.
 pub const AUTOPILOT_COMPONENT_ID: u8 = 1;
@@ -303,12 +305,12 @@ impl Inner {
         };
         let bytes = self
             .connection
-            .send_raw(&MAVLinkMessageRaw::V2(raw))
-            .map_err(|e| LinkError::Send {
+            .send(&raw)
+            .map_err(|reason| LinkError::Send {
                 message: message.message_name(),
-                reason: e.to_string(),
+                reason,
             })?;
-        // 0 bytes: a udpin link that has not heard from anyone yet has nowhere to send.
+        // 0 bytes: a udpin link not locked yet has nowhere to send.
         if bytes > 0 {
             self.log_frame(unsigned.raw_bytes());
             self.sent.fetch_add(1, Ordering::Relaxed);
@@ -317,25 +319,59 @@ impl Inner {
     }
 
     fn receive_loop(&self) {
+        let timed_out = |e: &std::io::Error| {
+            matches!(
+                e.kind(),
+                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+            )
+        };
+        let mut buffer = vec![0u8; UdpIn::MAX_DATAGRAM_BYTES];
         while !self.stop.load(Ordering::Relaxed) {
-            match self.connection.recv_raw() {
-                Ok(raw) => self.handle(&raw),
-                Err(MessageReadError::Io(e))
-                    if matches!(
-                        e.kind(),
-                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                    ) => {}
-                Err(MessageReadError::Parse(e)) => {
-                    self.state().counts.malformed += 1;
-                    tracing::debug!(error = %e, "undecodable MAVLink frame skipped");
-                }
-                Err(MessageReadError::Io(e)) => {
-                    tracing::error!(error = %e, "MAVLink link failed");
-                    self.state().closed = Some(e.to_string());
-                    self.changed.notify_all();
-                    return;
-                }
+            let failure = match &self.connection {
+                Connection::UdpIn(u) => match u.recv(&mut buffer) {
+                    Ok((n, from)) => {
+                        self.receive_datagram(&buffer[..n], from);
+                        None
+                    }
+                    Err(e) if timed_out(&e) => None,
+                    // An ICMP "port unreachable" from an earlier send: the peer is not up.
+                    Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => None,
+                    Err(e) => Some(e.to_string()),
+                },
+                Connection::Transport(c) => match c.recv_raw() {
+                    Ok(raw) => {
+                        match MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) {
+                            Ok(message) => self.handle(&raw, &message, None),
+                            Err(_) => self.state().counts.malformed += 1,
+                        }
+                        None
+                    }
+                    Err(MessageReadError::Io(e)) if timed_out(&e) => None,
+                    Err(MessageReadError::Parse(e)) => {
+                        self.state().counts.malformed += 1;
+                        tracing::debug!(error = %e, "undecodable MAVLink frame skipped");
+                        None
+                    }
+                    Err(MessageReadError::Io(e)) => Some(e.to_string()),
+                },
+            };
+            if let Some(reason) = failure {
+                tracing::error!(error = %reason, "MAVLink link failed");
+                self.state().closed = Some(reason);
+                self.changed.notify_all();
+                return;
             }
+        }
+    }
+
+    /// One datagram of a `udpin:` link from `from`: every frame in it, handled.
+    fn receive_datagram(&self, datagram: &[u8], from: SocketAddr) {
+        let decoded = decode(datagram);
+        if decoded.malformed > 0 {
+            self.state().counts.malformed += decoded.malformed as u64;
+        }
+        for (_, message, raw) in &decoded.frames {
+            self.handle(raw, message, Some(from));
         }
     }
 
@@ -369,14 +405,11 @@ impl Inner {
         false
     }
 
-    fn handle(&self, raw: &MAVLinkMessageRaw) {
+    /// One decoded frame (`from`: its sender's address on a `udpin:` link).
+    fn handle(&self, raw: &MAVLinkMessageRaw, message: &MavMessage, from: Option<SocketAddr>) {
         if !self.signature_ok(raw) {
             return;
         }
-        let Ok(message) = MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) else {
-            self.state().counts.malformed += 1;
-            return;
-        };
         match raw {
             MAVLinkMessageRaw::V1(f) => self.log_frame(f.raw_bytes()),
             MAVLinkMessageRaw::V2(f) if f.incompatibility_flags() & IFLAG_SIGNED == 0 => {
@@ -389,32 +422,46 @@ impl Inner {
                     component_id: f.component_id(),
                     sequence: f.sequence(),
                 };
-                unsigned.serialize_message(header, &message);
+                unsigned.serialize_message(header, message);
                 self.log_frame(unsigned.raw_bytes());
             }
         }
         let source = (raw.system_id().min(255) as u8, raw.component_id());
+        let udp = match &self.connection {
+            Connection::UdpIn(u) => Some(u),
+            Connection::Transport(_) => None,
+        };
         let mut state = self.state();
         if state.autopilot.is_none() {
-            if let MavMessage::HEARTBEAT(h) = &message {
+            if let MavMessage::HEARTBEAT(h) = message {
                 if source.1 == AUTOPILOT_COMPONENT_ID
                     && h.autopilot == MavAutopilot::MAV_AUTOPILOT_PX4
                 {
                     tracing::info!(
                         system_id = source.0,
                         component_id = source.1,
+                        ?from,
                         "locked onto the PX4 autopilot"
                     );
                     state.autopilot = Some(source);
+                    if let (Some(u), Some(from)) = (udp, from) {
+                        u.lock(from);
+                    }
                 }
             }
         }
-        if state.autopilot != Some(source) {
-            self.from_other(&mut state, source, &message);
+        // On UDP the autopilot is its ids *and* its address: the same ids from elsewhere are
+        // somebody else's.
+        let from_locked_address = match (udp.and_then(UdpIn::peer), from) {
+            (Some(peer), Some(from)) => peer == from,
+            _ => true,
+        };
+        if state.autopilot != Some(source) || !from_locked_address {
+            self.from_other(&mut state, source, message);
             return;
         }
         state.counts.from_autopilot += 1;
-        match &message {
+        match message {
             MavMessage::HEARTBEAT(_) => state.last_heartbeat = Some(Instant::now()),
             MavMessage::COMMAND_ACK(ack)
                 if ack.target_system == 0 || ack.target_system == self.config.system_id =>
@@ -430,7 +477,7 @@ impl Inner {
             }
             _ => {}
         }
-        state.telemetry.update(&message);
+        state.telemetry.update(message);
         drop(state);
         self.changed.notify_all();
     }
@@ -900,8 +947,13 @@ mod tests {
             link.wait_for_autopilot(Duration::from_secs(2)).unwrap(),
             (1, 1)
         );
-        // Another system's heartbeat with OFFBOARD does not change what we believe.
+        // Another system's heartbeat with OFFBOARD does not change what we believe, nor does
+        // the autopilot's ids from another address (which also must not redirect what we send).
         px4.send_to(&frame((2, 1), &px4_heartbeat(393_216, 157)), &to)
+            .unwrap();
+        let spoofer = UdpSocket::bind("127.0.0.1:0").unwrap();
+        spoofer
+            .send_to(&frame((1, 1), &px4_heartbeat(393_216, 157)), &to)
             .unwrap();
         px4.send_to(
             &frame(
@@ -922,8 +974,8 @@ mod tests {
         assert!(!t.heartbeat.unwrap().armed);
         assert_eq!(
             link.counts().dropped_foreign,
-            1,
-            "the other system's heartbeat"
+            2,
+            "the other system's heartbeat, the spoofed one"
         );
         // A command: the fake PX4 answers the second try.
         let responder = std::thread::spawn(move || {
