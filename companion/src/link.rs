@@ -690,6 +690,12 @@ impl Link {
         }
     }
 
+    /// Handles one datagram as the receive thread of a `udpin:` link does with each one it
+    /// reads: the socket-free entry of the fuzz target.
+    pub fn receive_datagram(&self, datagram: &[u8], from: SocketAddr) {
+        self.inner.receive_datagram(datagram, from);
+    }
+
     /// What was received and dropped so far.
     pub fn counts(&self) -> LinkCounts {
         let signing = self

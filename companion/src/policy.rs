@@ -292,13 +292,18 @@ impl Policy {
             path: path.to_path_buf(),
             source,
         })?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// [`Policy::load`] of a file's bytes; `path` names it in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Policy, PolicyError> {
         let not_onnx = |reason: String| PolicyError::NotOnnx {
             path: path.to_path_buf(),
             reason,
         };
         let onnx = tract_onnx::onnx();
         let proto = onnx
-            .proto_model_for_read(&mut bytes.as_slice())
+            .proto_model_for_read(&mut &bytes[..])
             .map_err(|e| not_onnx(format!("{e:#}")))?;
         let graph = match (
             &proto.graph,

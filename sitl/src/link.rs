@@ -183,38 +183,51 @@ impl Link {
             let Some((_, datagram, from)) = self.inbound.pop_front() else {
                 break;
             };
-            let decoded = decode(&datagram);
-            self.malformed += decoded.malformed as u64;
-            for (header, message, raw) in decoded.frames {
-                if let Some(signer) = self.signer.as_mut() {
-                    let verdict = signer.check(&raw, unix_us);
-                    if !verdict.accepted() {
-                        log_rejection(self.name, verdict, &header, from, signer);
-                        continue;
-                    }
+            received.extend(self.accept(&datagram, from, unix_us, tlog.as_deref_mut())?);
+        }
+        Ok(received)
+    }
+
+    /// What the link does with one datagram from `from` once it is delivered (after the
+    /// injected loss and latency): decodes it, checks each frame's signature, locks the partner
+    /// on the first accepted frame and logs the accepted ones.
+    pub fn accept(
+        &mut self,
+        datagram: &[u8],
+        from: SocketAddr,
+        unix_us: u64,
+        mut tlog: Option<&mut Tlog>,
+    ) -> io::Result<Vec<Received>> {
+        let mut received = Vec::new();
+        let decoded = decode(datagram);
+        self.malformed += decoded.malformed as u64;
+        for (header, message, raw) in decoded.frames {
+            if let Some(signer) = self.signer.as_mut() {
+                let verdict = signer.check(&raw, unix_us);
+                if !verdict.accepted() {
+                    log_rejection(self.name, verdict, &header, from, signer);
+                    continue;
                 }
-                // With a signer only an accepted frame may choose where the link sends.
-                if self.partner.is_none() {
-                    tracing::info!(link = self.name, partner = %from, "partner locked");
-                    self.partner = Some(from);
-                }
-                if let Some(t) = tlog.as_deref_mut() {
-                    match &raw {
-                        MAVLinkMessageRaw::V2(f)
-                            if f.incompatibility_flags() & IFLAG_SIGNED != 0 =>
-                        {
-                            t.write(unix_us, unsigned_frame(header, &message).raw_bytes())?
-                        }
-                        MAVLinkMessageRaw::V2(f) => t.write(unix_us, f.raw_bytes())?,
-                        MAVLinkMessageRaw::V1(f) => t.write(unix_us, f.raw_bytes())?,
-                    }
-                }
-                received.push(Received {
-                    header,
-                    message,
-                    from,
-                });
             }
+            // With a signer only an accepted frame may choose where the link sends.
+            if self.partner.is_none() {
+                tracing::info!(link = self.name, partner = %from, "partner locked");
+                self.partner = Some(from);
+            }
+            if let Some(t) = tlog.as_deref_mut() {
+                match &raw {
+                    MAVLinkMessageRaw::V2(f) if f.incompatibility_flags() & IFLAG_SIGNED != 0 => {
+                        t.write(unix_us, unsigned_frame(header, &message).raw_bytes())?
+                    }
+                    MAVLinkMessageRaw::V2(f) => t.write(unix_us, f.raw_bytes())?,
+                    MAVLinkMessageRaw::V1(f) => t.write(unix_us, f.raw_bytes())?,
+                }
+            }
+            received.push(Received {
+                header,
+                message,
+                from,
+            });
         }
         Ok(received)
     }

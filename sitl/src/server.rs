@@ -483,34 +483,10 @@ impl Server {
     /// Runs until `--once` is satisfied (or forever), writing one JSON line per episode end to
     /// `events`.
     pub fn run(&mut self, events: &mut impl Write) -> anyhow::Result<()> {
-        let dt_s = self.cfg.world.integration.dt_s;
         let wall_start = Instant::now();
         let mut last_flush = wall_start;
         tracing::info!(scenario = %self.cfg.scenario.name, seed = self.cfg.seed, "episode 0 starts");
-        loop {
-            let now_us = unix_us();
-            self.now = Instant::now();
-            for link in [ONBOARD, GCS] {
-                let received = self.links[link].receive(now_us, self.now, self.tlog.as_mut())?;
-                for rx in received {
-                    self.handle(link, rx, now_us)?;
-                }
-            }
-            self.step(dt_s);
-            if let Some(camera) = self.camera.as_mut() {
-                camera.tick(&self.episode.world, self.episode.index, self.boot_s)?;
-            }
-            if self.bookkeep_episode(events, now_us)? {
-                break;
-            }
-            self.send_telemetry(now_us)?;
-            self.send_notices(now_us)?;
-            for link in &mut self.links {
-                link.flush(self.now)
-                    .with_context(|| format!("{} link: send failed", link.name))?;
-            }
-            self.log_signing_rejections();
-
+        while !self.tick(events)? {
             if let Some(tlog) = self.tlog.as_mut() {
                 if last_flush.elapsed() >= TLOG_FLUSH_PERIOD {
                     tlog.flush()?;
@@ -558,6 +534,45 @@ impl Server {
                     "signing totals"
                 );
             }
+        }
+        Ok(())
+    }
+
+    /// One turn of the server loop: what arrived on both links, one physics step, the camera,
+    /// the episode's bookkeeping, telemetry. True when `--once` is satisfied.
+    pub fn tick(&mut self, events: &mut impl Write) -> anyhow::Result<bool> {
+        let now_us = unix_us();
+        self.now = Instant::now();
+        for link in [ONBOARD, GCS] {
+            let received = self.links[link].receive(now_us, self.now, self.tlog.as_mut())?;
+            for rx in received {
+                self.handle(link, rx, now_us)?;
+            }
+        }
+        self.step(self.cfg.world.integration.dt_s);
+        if let Some(camera) = self.camera.as_mut() {
+            camera.tick(&self.episode.world, self.episode.index, self.boot_s)?;
+        }
+        if self.bookkeep_episode(events, now_us)? {
+            return Ok(true);
+        }
+        self.send_telemetry(now_us)?;
+        self.send_notices(now_us)?;
+        for link in &mut self.links {
+            link.flush(self.now)
+                .with_context(|| format!("{} link: send failed", link.name))?;
+        }
+        self.log_signing_rejections();
+        Ok(false)
+    }
+
+    /// Handles one datagram as if link `link` (0 onboard, 1 GCS) had just delivered it from
+    /// `from`: the socket-free entry of the fuzz target and the in-process tests.
+    pub fn inject(&mut self, link: usize, datagram: &[u8], from: SocketAddr) -> anyhow::Result<()> {
+        let now_us = unix_us();
+        let link = link.min(GCS);
+        for rx in self.links[link].accept(datagram, from, now_us, self.tlog.as_mut())? {
+            self.handle(link, rx, now_us)?;
         }
         Ok(())
     }
