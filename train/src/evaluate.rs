@@ -62,6 +62,7 @@ impl Pilot for PidPilot {
         Ok(self.0.act(&PidInputs {
             lvs: env.lvs_output(),
             attitude: world.uav_estimate().attitude,
+            velocity_ne_m_s: world.uav_estimate().velocity_ned_m_s.xy(),
             range_m: world.rangefinder_m(),
         }))
     }
