@@ -24,6 +24,7 @@ use lvs::detect::testframes::{self, Camera, Draw};
 use lvs::frame::{encode, FrameMeta, PixelFormat, Reassembler, DEFAULT_FRAGMENT_BYTES};
 use lvs::marker::{generate, MARKER_SIDE_M};
 use lvs::state::StateParams;
+use lvs::track::VehicleState;
 use lvs::{DetectorParams, LandingVisionSystem, MarkerTemplate};
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MAVLinkV2MessageRaw, MavHeader};
@@ -134,6 +135,12 @@ fn main() {
     let lvs = LandingVisionSystem::new(template, DetectorParams::default(), StateParams::default());
     let mut control = ControlStep::new(lvs, policy);
     let limits = VelocityLimits::default();
+    // Level, 3 m over the plate, descending slowly forward.
+    let vehicle = VehicleState {
+        attitude: nalgebra::UnitQuaternion::identity(),
+        velocity_ned_m_s: nalgebra::Vector3::new(0.1, 0.0, 0.2),
+        range_m: Some(3.0),
+    };
     let mut reassembler = Reassembler::default();
     let mut setpoint = MAVLinkV2MessageRaw::new();
     // per frame, per round, µs: the whole period; scaling + limits + encode; the policy alone
@@ -157,7 +164,7 @@ fn main() {
                 frame.pixels,
             )
             .expect("GRAY8 bytes");
-            let step = control.step(&image, 3.0, [0.1, 0.0, 0.2]);
+            let step = control.step(&image, &vehicle);
             let t1 = Instant::now();
             let velocity = limits.clamp(step.velocity_ned_m_s.unwrap_or([0.0; 3]));
             setpoint.serialize_message(

@@ -3,6 +3,8 @@
 //! does in process, so the policy sees in flight what it saw in training.
 
 use image::GrayImage;
+use lvs::layout::Observer;
+use lvs::track::{Pinhole, VehicleState};
 use lvs::{LandingVisionSystem, LvsOutput};
 
 use crate::policy::{Contract, Policy, PolicyError};
@@ -17,20 +19,27 @@ pub struct Step {
     pub velocity_ned_m_s: Option<[f32; 3]>,
 }
 
-/// The LVS and the policy with the observation buffer between them.
+/// The LVS and the policy with the observation between them.
 pub struct ControlStep {
     lvs: LandingVisionSystem,
+    observer: Observer,
     policy: Policy,
     observation: Vec<f32>,
 }
 
 impl ControlStep {
     pub fn new(lvs: LandingVisionSystem, policy: Policy) -> Self {
-        let n = policy.contract().layout.n_values();
+        let c = policy.contract();
+        let camera = Pinhole {
+            width_px: c.camera_width_px,
+            height_px: c.camera_height_px,
+            fov_deg: c.camera_fov_deg,
+        };
         Self {
             lvs,
+            observer: Observer::new(c.layout, camera, 1.0 / c.control_rate_hz),
+            observation: Vec::with_capacity(c.layout.n_values()),
             policy,
-            observation: Vec::with_capacity(n),
         }
     }
 
@@ -42,9 +51,11 @@ impl ControlStep {
         &self.policy
     }
 
-    /// Forgets the flight so far (the LVS's memory), as at the start of an episode.
+    /// Forgets the flight so far (the LVS's memory, the marker's track), as at the start of an
+    /// episode.
     pub fn reset(&mut self) {
         self.lvs.reset();
+        self.observer.reset();
     }
 
     /// The observation of the last step.
@@ -52,14 +63,11 @@ impl ControlStep {
         &self.observation
     }
 
-    /// Runs the period on `frame` with the rangefinder's distance (m) and the velocity estimate
-    /// (NED, m/s) of now.
-    pub fn step(&mut self, frame: &GrayImage, range_m: f32, velocity_ned_m_s: [f32; 3]) -> Step {
+    /// Runs the period on `frame` with what PX4 says of the vehicle now.
+    pub fn step(&mut self, frame: &GrayImage, vehicle: &VehicleState) -> Step {
         let lvs = self.lvs.process(frame);
-        let contract = self.policy.contract();
-        contract
-            .layout
-            .observe(&lvs.state, range_m, velocity_ned_m_s, &mut self.observation);
+        self.observer
+            .observe(&lvs, vehicle, &mut self.observation);
         let action = self.policy.act(&self.observation);
         let velocity_ned_m_s = action
             .as_ref()

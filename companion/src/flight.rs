@@ -396,11 +396,7 @@ impl Flight {
             return Ok(None);
         }
         let telemetry = self.link.telemetry();
-        let range_m = telemetry.range_m.unwrap_or(0.0);
-        let velocity = telemetry
-            .local_position
-            .map_or([0.0; 3], |p| [p.vx, p.vy, p.vz]);
-        let step = self.control.step(&frame.image, range_m, velocity);
+        let step = self.control.step(&frame.image, &telemetry.vehicle());
         self.processed += 1;
         let detected = step.lvs.detection.is_some();
         self.detections += u64::from(detected);

@@ -13,9 +13,11 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use lvs::track::VehicleState;
 use mavlink::dialects::common::*;
 use mavlink::error::MessageReadError;
 use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader, Message};
+use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -153,7 +155,8 @@ pub struct Telemetry {
     pub heartbeat: Option<AutopilotHeartbeat>,
     pub landed_state: Option<MavLandedState>,
     pub local_position: Option<LOCAL_POSITION_NED_DATA>,
-    /// Rangefinder distance, metres (DISTANCE_SENSOR.current_distance / 100).
+    /// Rangefinder distance, metres (DISTANCE_SENSOR.current_distance / 100); None while it
+    /// reads out of range (at max_distance or signal_quality 1, "invalid", as `sitl` sends it).
     pub range_m: Option<f32>,
     pub attitude: Option<ATTITUDE_DATA>,
     pub global_position: Option<GLOBAL_POSITION_INT_DATA>,
@@ -163,6 +166,19 @@ pub struct Telemetry {
 }
 
 impl Telemetry {
+    /// The vehicle as the observation needs it (level and still for what has not arrived).
+    pub fn vehicle(&self) -> VehicleState {
+        VehicleState {
+            attitude: self.attitude.as_ref().map_or(UnitQuaternion::identity(), |a| {
+                UnitQuaternion::from_euler_angles(a.roll.into(), a.pitch.into(), a.yaw.into())
+            }),
+            velocity_ned_m_s: self.local_position.as_ref().map_or(Vector3::zeros(), |p| {
+                Vector3::new(p.vx.into(), p.vy.into(), p.vz.into())
+            }),
+            range_m: self.range_m.map(f64::from),
+        }
+    }
+
     fn note_boot_ms(&mut self, time_boot_ms: u32) {
         let t_s = f64::from(time_boot_ms) / 1000.0;
         self.autopilot_time_s = Some(self.autopilot_time_s.map_or(t_s, |old| old.max(t_s)));
@@ -185,7 +201,8 @@ impl Telemetry {
             }
             MavMessage::DISTANCE_SENSOR(d) => {
                 self.note_boot_ms(d.time_boot_ms);
-                self.range_m = Some(f32::from(d.current_distance) / 100.0);
+                let valid = d.current_distance < d.max_distance && d.signal_quality != 1;
+                self.range_m = valid.then(|| f32::from(d.current_distance) / 100.0);
             }
             MavMessage::ATTITUDE(a) => {
                 self.note_boot_ms(a.time_boot_ms);

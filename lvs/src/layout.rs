@@ -1,7 +1,17 @@
 //! Named observation layouts: which values the policy sees, in which order. A policy file
 //! declares the layout it was trained on, and the companion refuses a layout it cannot build.
+//! [`Observer`] builds them, in training and in flight alike.
 
 use crate::state::STATE_LEN;
+use crate::track::{MarkerTrack, Pinhole, TrackParams, VehicleState};
+use crate::LvsOutput;
+
+/// The range value of a rangefinder out of range, m (PX4's DISTANCE_SENSOR max_distance in
+/// `sitl`).
+pub const RANGE_OUT_OF_RANGE_M: f32 = 15.0;
+
+/// The `marker_unseen_s` value of a marker unseen this long or never seen, s.
+pub const UNSEEN_CAP_S: f32 = 5.0;
 
 /// An observation layout.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -11,16 +21,21 @@ pub enum ObservationLayout {
     /// The 9 LVS values, then the rangefinder's distance to what is below (m) and the UAV's
     /// velocity estimate in NED (m/s): 13 values.
     Lvs9AltVel,
+    /// `lvs9_alt_vel`, then the marker's track ([`crate::track`]): its offset from the UAV
+    /// (NED m), the UGV's velocity (NED m/s), both 0 before the first sighting, and the time
+    /// since the marker was last found (s, at most [`UNSEEN_CAP_S`]): 18 values.
+    Lvs9Track,
 }
 
 impl ObservationLayout {
-    pub const ALL: [ObservationLayout; 2] = [Self::Lvs9, Self::Lvs9AltVel];
+    pub const ALL: [ObservationLayout; 3] = [Self::Lvs9, Self::Lvs9AltVel, Self::Lvs9Track];
 
     /// The name a policy file carries.
     pub fn name(self) -> &'static str {
         match self {
             Self::Lvs9 => "lvs9",
             Self::Lvs9AltVel => "lvs9_alt_vel",
+            Self::Lvs9Track => "lvs9_track",
         }
     }
 
@@ -35,10 +50,8 @@ impl ObservationLayout {
 
     /// Names of the values, in order (with units where they have one).
     pub fn fields(self) -> &'static [&'static str] {
-        const LVS9: [&str; STATE_LEN] = [
-            "lvs_0", "lvs_1", "lvs_2", "lvs_3", "lvs_4", "lvs_5", "lvs_6", "lvs_7", "lvs_8",
-        ];
-        const LVS9_ALT_VEL: [&str; STATE_LEN + 4] = [
+        // Every layout is a prefix of the longest.
+        const LVS9_TRACK: [&str; STATE_LEN + 9] = [
             "lvs_0",
             "lvs_1",
             "lvs_2",
@@ -52,43 +65,157 @@ impl ObservationLayout {
             "velocity_north_m_s",
             "velocity_east_m_s",
             "velocity_down_m_s",
+            "marker_north_m",
+            "marker_east_m",
+            "ugv_velocity_north_m_s",
+            "ugv_velocity_east_m_s",
+            "marker_unseen_s",
         ];
         match self {
-            Self::Lvs9 => &LVS9,
-            Self::Lvs9AltVel => &LVS9_ALT_VEL,
-        }
-    }
-
-    /// Builds the observation from the LVS state and the vehicle's own sensors.
-    pub fn observe(
-        self,
-        state: &[f32; STATE_LEN],
-        range_m: f32,
-        velocity_ned_m_s: [f32; 3],
-        out: &mut Vec<f32>,
-    ) {
-        out.clear();
-        out.extend_from_slice(state);
-        if self == Self::Lvs9AltVel {
-            out.push(range_m);
-            out.extend_from_slice(&velocity_ned_m_s);
+            Self::Lvs9 => &LVS9_TRACK[..STATE_LEN],
+            Self::Lvs9AltVel => &LVS9_TRACK[..STATE_LEN + 4],
+            Self::Lvs9Track => &LVS9_TRACK,
         }
     }
 }
 
+/// Builds a layout's observations frame by frame: keeps the marker's track.
+#[derive(Clone, Debug)]
+pub struct Observer {
+    layout: ObservationLayout,
+    track: MarkerTrack,
+    dt_s: f64,
+}
+
+impl Observer {
+    /// An observer for frames of `camera`, one every `dt_s` (the control period).
+    pub fn new(layout: ObservationLayout, camera: Pinhole, dt_s: f64) -> Self {
+        Self {
+            layout,
+            track: MarkerTrack::new(TrackParams::default(), camera, dt_s),
+            dt_s,
+        }
+    }
+
+    pub fn layout(&self) -> ObservationLayout {
+        self.layout
+    }
+
+    /// Forgets the flight (the track).
+    pub fn reset(&mut self) {
+        self.track.reset();
+    }
+
+    /// The observation of this frame from the LVS's output and the vehicle's own sensors.
+    pub fn observe(&mut self, lvs: &LvsOutput, vehicle: &VehicleState, out: &mut Vec<f32>) {
+        self.track.update(lvs, vehicle);
+        out.clear();
+        out.extend_from_slice(&lvs.state);
+        if self.layout == ObservationLayout::Lvs9 {
+            return;
+        }
+        let v = vehicle.velocity_ned_m_s.map(|x| x as f32);
+        out.push(vehicle.range_m.map_or(RANGE_OUT_OF_RANGE_M, |r| r as f32));
+        out.extend_from_slice(v.as_slice());
+        if self.layout == ObservationLayout::Lvs9AltVel {
+            return;
+        }
+        let (offset, ugv) = self.track.estimate().map_or(([0.0; 2], [0.0; 2]), |t| {
+            (
+                [t.offset_ne_m.x as f32, t.offset_ne_m.y as f32],
+                [
+                    t.target_velocity_ne_m_s.x as f32,
+                    t.target_velocity_ne_m_s.y as f32,
+                ],
+            )
+        });
+        out.extend_from_slice(&offset);
+        out.extend_from_slice(&ugv);
+        let unseen_s = if self.track.estimate().is_none() {
+            UNSEEN_CAP_S
+        } else {
+            (lvs.frames_since_detection as f32 * self.dt_s as f32).min(UNSEEN_CAP_S)
+        };
+        out.push(unseen_s);
+    }
+}
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    fn camera() -> Pinhole {
+        Pinhole {
+            width_px: 320,
+            height_px: 240,
+            fov_deg: 120.0,
+        }
+    }
 
     #[test]
     fn names_round_trip_and_lengths_match_what_observe_builds() {
+        let lvs = LvsOutput {
+            state: [0.5; STATE_LEN],
+            detection: None,
+            frames_since_detection: 3,
+            tracked: false,
+        };
+        let vehicle = VehicleState {
+            attitude: UnitQuaternion::identity(),
+            velocity_ned_m_s: Vector3::new(1.0, 0.0, -0.5),
+            range_m: None,
+        };
         for layout in ObservationLayout::ALL {
             assert_eq!(ObservationLayout::from_name(layout.name()), Some(layout));
             let mut obs = Vec::new();
-            layout.observe(&[0.5; STATE_LEN], 2.0, [1.0, 0.0, -0.5], &mut obs);
+            Observer::new(layout, camera(), 0.1).observe(&lvs, &vehicle, &mut obs);
             assert_eq!(obs.len(), layout.n_values());
+            assert_eq!(obs[..STATE_LEN], [0.5; STATE_LEN]);
+            if layout != ObservationLayout::Lvs9 {
+                assert_eq!(obs[9..13], [RANGE_OUT_OF_RANGE_M, 1.0, 0.0, -0.5]);
+            }
         }
         assert_eq!(ObservationLayout::Lvs9.n_values(), 9);
+        assert_eq!(ObservationLayout::Lvs9Track.n_values(), 18);
         assert_eq!(ObservationLayout::from_name("lvs10"), None);
+    }
+
+    #[test]
+    fn the_track_layout_shows_the_offset_the_ugv_velocity_and_the_time_unseen() {
+        let mut observer = Observer::new(ObservationLayout::Lvs9Track, camera(), 0.1);
+        let vehicle = VehicleState {
+            attitude: UnitQuaternion::identity(),
+            velocity_ned_m_s: Vector3::zeros(),
+            range_m: Some(2.0),
+        };
+        let mut lvs = LvsOutput {
+            state: [0.0; STATE_LEN],
+            detection: None,
+            frames_since_detection: 0,
+            tracked: false,
+        };
+        let mut obs = Vec::new();
+        observer.observe(&lvs, &vehicle, &mut obs);
+        assert_eq!(obs[13..], [0.0, 0.0, 0.0, 0.0, UNSEEN_CAP_S], "never seen");
+        // The marker 1 m east (the right edge of a 120 deg camera is 60 deg off, 2 m down).
+        let right_px = 159.5 + camera().focal_length_px() as f32 / 2.0;
+        lvs.detection = Some(crate::Detection {
+            corners_px: [[0.0; 2]; 4],
+            bbox_px: [0.0; 4],
+            center_px: [right_px, 119.5],
+            matches: 40,
+            inliers: 30,
+            confidence: 0.8,
+        });
+        observer.observe(&lvs, &vehicle, &mut obs);
+        assert!((obs[14] - 1.0).abs() < 1e-5 && obs[13].abs() < 1e-6, "{obs:?}");
+        assert_eq!(obs[15..], [0.0, 0.0, 0.0], "first sighting: UGV still, seen now");
+        lvs.detection = None;
+        lvs.frames_since_detection = 4;
+        observer.observe(&lvs, &vehicle, &mut obs);
+        assert!((obs[17] - 0.4).abs() < 1e-6, "{obs:?}");
+        observer.reset();
+        observer.observe(&lvs, &vehicle, &mut obs);
+        assert_eq!(obs[17], UNSEEN_CAP_S);
     }
 }

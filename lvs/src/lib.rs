@@ -16,6 +16,7 @@ pub mod matching;
 pub mod orb;
 pub mod pipeline;
 pub mod state;
+pub mod track;
 
 pub use detect::{Detection, DetectorParams, MarkerDetector, MarkerTemplate, TemplateParams};
 pub use error::LvsError;

@@ -17,8 +17,9 @@ use std::collections::BTreeMap;
 
 use companion::policy::Contract;
 use image::GrayImage;
-use lvs::layout::ObservationLayout;
+use lvs::layout::{ObservationLayout, Observer};
 use lvs::state::{StateParams, STATE_LEN};
+use lvs::track::VehicleState;
 use lvs::{DetectorParams, LandingVisionSystem, LvsOutput, MarkerTemplate};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -27,7 +28,6 @@ use sitl::camera::{Camera, CameraError, CameraParams};
 use sitl::params::Params;
 use sitl::world::{
     EpisodeEnd, EpisodeSpec, Outcome, Scenario, TrajectorySetpoint, World, WorldParams,
-    RANGEFINDER_MAX_M,
 };
 
 /// Side of the marker image the camera draws and the LVS template is built from, pixels (the
@@ -141,7 +141,7 @@ impl Default for EnvParams {
     }
 }
 
-/// Serde for a layout as its name (`lvs9`, `lvs9_alt_vel`).
+/// Serde for a layout as its name (`lvs9`, `lvs9_alt_vel`, `lvs9_track`).
 mod layout_name {
     use lvs::layout::ObservationLayout;
     use serde::{de::Error, Deserialize, Deserializer, Serializer};
@@ -309,6 +309,7 @@ pub struct LandingEnv {
     /// The camera as built, cloned at every reset so the sensor noise restarts.
     camera_at_start: Camera,
     lvs: LandingVisionSystem,
+    observer: Observer,
     world: World,
     frame: GrayImage,
     lvs_output: LvsOutput,
@@ -340,6 +341,11 @@ impl LandingEnv {
             camera_at_start: camera.clone(),
             camera,
             lvs,
+            observer: Observer::new(
+                params.layout,
+                params.camera.pinhole(),
+                params.control_dt_s(),
+            ),
             frame: GrayImage::new(params.camera.width_px, params.camera.height_px),
             lvs_output: LvsOutput {
                 state: [0.0; STATE_LEN],
@@ -372,6 +378,7 @@ impl LandingEnv {
         self.world = World::new(&spec, &self.world_params, seed);
         self.end = None;
         self.lvs.reset();
+        self.observer.reset();
         if self.params.camera.noise_std > 0.0 {
             self.camera = self.camera_at_start.clone();
         }
@@ -403,14 +410,20 @@ impl LandingEnv {
     fn observe(&mut self) {
         self.camera.render(&self.world, &mut self.frame);
         self.lvs_output = self.lvs.process(&self.frame);
-        let range_m = self.world.rangefinder_m().unwrap_or(RANGEFINDER_MAX_M);
-        let v = self.world.uav_estimate().velocity_ned_m_s;
-        self.params.layout.observe(
-            &self.lvs_output.state,
-            range_m as f32,
-            [v.x as f32, v.y as f32, v.z as f32],
-            &mut self.obs,
-        );
+        let vehicle = self.vehicle();
+        self.observer
+            .observe(&self.lvs_output, &vehicle, &mut self.obs);
+    }
+
+    /// What PX4 would tell the companion of the vehicle now: the estimate's attitude and
+    /// velocity (ATTITUDE, LOCAL_POSITION_NED) and the rangefinder (DISTANCE_SENSOR).
+    pub fn vehicle(&self) -> VehicleState {
+        let estimate = self.world.uav_estimate();
+        VehicleState {
+            attitude: estimate.attitude,
+            velocity_ned_m_s: estimate.velocity_ned_m_s,
+            range_m: self.world.rangefinder_m(),
+        }
     }
 
     /// One control period with action in [-1,1]^3 (tanh output), velocity setpoint through

@@ -16,7 +16,7 @@ use nalgebra::{Vector2, Vector3};
 use serde::Serialize;
 use sitl::world::{EndReason, EpisodeEnd, Outcome, Scenario};
 
-use crate::baseline::{PidController, PidInputs, PidParams};
+use crate::baseline::{PidController, PidParams};
 use crate::env::{EnvError, EnvParams, LandingEnv};
 
 /// Why an evaluation failed.
@@ -46,7 +46,7 @@ impl PidPilot {
     pub fn new(params: PidParams, env: &EnvParams) -> Self {
         Self(PidController::new(
             params,
-            env.camera,
+            env.camera.pinhole(),
             env.action_scale_m_s,
             env.control_dt_s(),
         ))
@@ -58,13 +58,7 @@ impl Pilot for PidPilot {
         self.0.reset();
     }
     fn act(&mut self, env: &LandingEnv, _obs: &[f32]) -> Result<[f32; 3], String> {
-        let world = env.world();
-        Ok(self.0.act(&PidInputs {
-            lvs: env.lvs_output(),
-            attitude: world.uav_estimate().attitude,
-            velocity_ne_m_s: world.uav_estimate().velocity_ned_m_s.xy(),
-            range_m: world.rangefinder_m(),
-        }))
+        Ok(self.0.act(env.lvs_output(), &env.vehicle()))
     }
 }
 

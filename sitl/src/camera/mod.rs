@@ -162,7 +162,16 @@ impl CameraParams {
 
     /// Focal length, pixels.
     pub fn focal_length_px(&self) -> f64 {
-        0.5 * f64::from(self.width_px) / (0.5 * self.fov_deg.to_radians()).tan()
+        self.pinhole().focal_length_px()
+    }
+
+    /// The intrinsics the LVS's consumers see the frames through.
+    pub fn pinhole(&self) -> lvs::track::Pinhole {
+        lvs::track::Pinhole {
+            width_px: self.width_px,
+            height_px: self.height_px,
+            fov_deg: self.fov_deg,
+        }
     }
 }
 
