@@ -1,34 +1,102 @@
-use train::env::{EnvParams, LandingEnv};
-use train::evaluate::{Pilot, PidPilot, PolicyPilot};
-use train::baseline::PidParams;
+//! Flies one seeded trial as `evaluate` does and prints every control step as CSV: the truth
+//! (heights, the UAV's position relative to the marker, velocities, the UGV), what the LVS saw
+//! and the action. The way to see why a trial failed.
+//!
+//! ```sh
+//! cargo run --release -p train --example trace -- --scenario b --seed 1001 --policy models/land-acl-td3.onnx
+//! cargo run --release -p train --example trace -- --scenario b --seed 1001 --controller-pid
+//! ```
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Parser;
+use companion::policy::Policy;
 use sitl::world::Scenario;
-fn main() {
-    let a: Vec<String> = std::env::args().collect();
-    let scen = Scenario::by_name(&a[1]).unwrap();
-    let seed: u64 = a[2].parse().unwrap();
-    let mut pilot: Box<dyn Pilot>;
-    let params;
-    if a[3] == "pid" {
-        params = EnvParams::default();
-        pilot = Box::new(PidPilot::new(PidParams::default(), &params));
-    } else {
-        let policy = companion::policy::Policy::load(std::path::Path::new(&a[3])).unwrap();
-        params = EnvParams::from_contract(policy.contract()).unwrap();
-        pilot = Box::new(PolicyPilot(policy));
-    }
-    let mut env = LandingEnv::new(params).unwrap();
-    let mut obs = env.reset(&scen.sample(seed), seed);
-    let t0 = env.world().t_s();
-    loop {
-        if let Some(e) = env.world().episode_end() { println!("END {:?}", e); break; }
-        let act = pilot.act(&env, &obs).unwrap();
-        let w = env.world();
-        let d = w.uav().position_ned_m - w.marker_position_ned_m();
-        let l = env.lvs_output();
-        println!("t {:5.1} alt {:4.2} rel {:+5.2} {:+5.2} uavv {:+4.2} {:+4.2} ugv {:.2} hdg {:+5.2} det {} fsd {} trk {} act {:+4.2} {:+4.2} {:+4.2} st {:?}",
-            w.t_s()-t0, -w.uav().position_ned_m.z, d.x, d.y, w.uav().velocity_ned_m_s.x, w.uav().velocity_ned_m_s.y,
-            w.ugv().speed_m_s, w.ugv().heading_rad, l.detection.is_some() as u8, l.frames_since_detection, l.tracked as u8, act[0], act[1], act[2],
-            l.state.iter().map(|v| (v*100.0).round()/100.0).collect::<Vec<_>>());
-        obs = env.step(act).obs;
+use train::baseline::PidParams;
+use train::env::{EnvParams, LandingEnv};
+use train::evaluate::{PidPilot, Pilot, PolicyPilot};
+
+#[derive(Debug, Parser)]
+#[command(about = "Print one evaluation trial step by step as CSV")]
+struct Args {
+    /// Scenario a or b.
+    #[arg(long, default_value = "a")]
+    scenario: String,
+    /// The trial's seed (evaluate's trial i of --seed S is seed S + i).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// The policy to fly.
+    #[arg(long, required_unless_present = "controller_pid")]
+    policy: Option<PathBuf>,
+    /// Fly the PID baseline instead.
+    #[arg(long)]
+    controller_pid: bool,
+}
+
+fn run(args: Args) -> Result<(), String> {
+    let scenario = Scenario::by_name(&args.scenario).map_err(|e| e.to_string())?;
+    let (params, mut pilot): (EnvParams, Box<dyn Pilot>) = match &args.policy {
+        Some(path) if !args.controller_pid => {
+            let policy = Policy::load(path).map_err(|e| e.to_string())?;
+            let params = EnvParams::from_contract(policy.contract()).map_err(|e| e.to_string())?;
+            (params, Box::new(PolicyPilot(policy)))
+        }
+        _ => {
+            let params = EnvParams::default();
+            let pid = PidPilot::new(PidParams::default(), &params);
+            (params, Box::new(pid))
+        }
+    };
+    let mut env = LandingEnv::new(params).map_err(|e| e.to_string())?;
+    let mut obs = env.reset(&scenario.sample(args.seed), args.seed);
+    let start_s = env.world().t_s();
+    println!(
+        "t_s,height_m,range_m,offset_north_m,offset_east_m,uav_vn_m_s,uav_ve_m_s,ugv_speed_m_s,\
+         ugv_heading_rad,detected,frames_since_detection,tracked,action_n,action_e,action_d"
+    );
+    let end = loop {
+        if let Some(end) = env.world().episode_end() {
+            break end;
+        }
+        let action = pilot.act(&env, &obs)?;
+        let world = env.world();
+        let uav = world.uav();
+        let offset = uav.position_ned_m - world.marker_position_ned_m();
+        let lvs = env.lvs_output();
+        println!(
+            "{:.2},{:.3},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{:.3},{:.3},{:.3}",
+            world.t_s() - start_s,
+            -uav.position_ned_m.z,
+            world.rangefinder_m().map_or("".into(), |r| format!("{r:.3}")),
+            offset.x,
+            offset.y,
+            uav.velocity_ned_m_s.x,
+            uav.velocity_ned_m_s.y,
+            world.ugv().speed_m_s,
+            world.ugv().heading_rad,
+            u8::from(lvs.detection.is_some()),
+            lvs.frames_since_detection,
+            u8::from(lvs.tracked),
+            action[0],
+            action[1],
+            action[2],
+        );
+        obs = env.step(action).obs;
+    };
+    eprintln!(
+        "{:?} ({:?}), landing distance {:.3} m",
+        end.outcome, end.reason, end.landing_distance_m
+    );
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("trace: error: {e}");
+            ExitCode::FAILURE
+        }
     }
 }
