@@ -24,6 +24,7 @@ use crate::learner::{Algo, Learner, Schedule};
 use crate::replay::ReplayBuffer;
 use crate::sac::SacConfig;
 use crate::td3::Td3Config;
+use lvs::layout::ObservationLayout;
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -194,6 +195,12 @@ impl TrainConfig {
                     actor_lr: 3e-4,
                     hidden: vec![64, 64],
                     ..SacConfig::default()
+                },
+                // The policy sees the marker's track as the PID steers on it (the 3x3 state
+                // and the velocity alone: 26 % in scenario b, README).
+                env: EnvParams {
+                    layout: ObservationLayout::Lvs9Track,
+                    ..EnvParams::default()
                 },
                 ..paper
             }),
