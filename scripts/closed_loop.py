@@ -4,7 +4,7 @@ sitl's verdicts summarised as evaluate's Table 4 (success rate, landing distance
 with `evaluate` on the same scenario. Extra arguments after `--` go to sitl (e.g. faults).
 
     scripts/closed_loop --scenario b --flights 20 [--first-seed 0] [--speed 2] [--policy FILE]
-        [--out DIR] [-- --link-loss 0.1 --link-latency-ms 50]
+        [--out DIR] [--instance I] [-- --link-loss 0.1 --link-latency-ms 50]
 """
 
 import argparse
@@ -24,14 +24,14 @@ def fly(args, seed, out_dir):
     out_dir.mkdir(parents=True, exist_ok=True)
     with open(out_dir / "events.jsonl", "w") as events, open(out_dir / "sitl.log", "w") as log:
         sitl = subprocess.Popen(
-            [str(TARGET / "sitl"), "--once", "--scenario", args.scenario, "--seed", str(seed),
-             "--speed", str(args.speed), *args.sitl_args],
+            [str(TARGET / "sitl"), "--once", "--instance", str(args.instance), "--scenario",
+             args.scenario, "--seed", str(seed), "--speed", str(args.speed), *args.sitl_args],
             stdout=events, stderr=log)
     try:
         with open(out_dir / "companion.stderr", "w") as err:
             companion = subprocess.run(
-                [str(TARGET / "companion"), "--mavlink", "udpin:127.0.0.1:14540",
-                 "--camera", "udp:127.0.0.1:5600", "--policy", str(args.policy),
+                [str(TARGET / "companion"), "--mavlink", f"udpin:127.0.0.1:{14540 + args.instance}",
+                 "--camera", f"udp:127.0.0.1:{5600 + args.instance}", "--policy", str(args.policy),
                  "--log-dir", str(out_dir)],
                 stdout=subprocess.PIPE, stderr=err, text=True, timeout=300)
         sitl.wait(timeout=60)
@@ -51,6 +51,8 @@ def main():
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--speed", type=float, default=1.0,
                         help="sitl's simulation speed (the companion runs on the wall clock)")
+    parser.add_argument("--instance", type=int, default=0,
+                        help="PX4 SITL instance (ports), so runs can go side by side")
     parser.add_argument("--policy", type=Path, default=ROOT / "models" / "land-acl-td3.onnx")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "closed_loop")
     parser.add_argument("sitl_args", nargs="*", help="after --: more sitl arguments")
