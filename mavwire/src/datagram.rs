@@ -38,19 +38,17 @@ pub fn decode(bytes: &[u8]) -> Decoded {
 mod tests {
     use super::*;
     use mavlink::dialects::common::{HEARTBEAT_DATA, PING_DATA};
-    use mavlink::{MAVLinkV1MessageRaw, MAVLinkV2MessageRaw};
-
-    fn v2_frame(message: &MavMessage) -> Vec<u8> {
-        let mut f = MAVLinkV2MessageRaw::new();
-        f.serialize_message(
-            MavHeader {
-                system_id: 255,
-                component_id: 190,
-                sequence: 7,
-            },
-            message,
-        );
-        f.raw_bytes().to_vec()
+    use mavlink::MavlinkVersion;
+    /// `message` from (255, 190) with `sequence`, as MAVLink `version` writes it.
+    fn frame(version: MavlinkVersion, sequence: u8, message: &MavMessage) -> Vec<u8> {
+        let header = MavHeader {
+            system_id: 255,
+            component_id: 190,
+            sequence,
+        };
+        let mut bytes = Vec::new();
+        mavlink::write_versioned_msg(&mut bytes, version, header, message).expect("in memory");
+        bytes
     }
 
     #[test]
@@ -60,17 +58,8 @@ mod tests {
             seq: 3,
             ..PING_DATA::DEFAULT
         });
-        let mut v1 = MAVLinkV1MessageRaw::new();
-        v1.serialize_message(
-            MavHeader {
-                system_id: 255,
-                component_id: 0,
-                sequence: 1,
-            },
-            &ping,
-        );
-        let mut datagram = v2_frame(&hb);
-        datagram.extend_from_slice(v1.raw_bytes());
+        let mut datagram = frame(MavlinkVersion::V2, 7, &hb);
+        datagram.extend(frame(MavlinkVersion::V1, 1, &ping));
         let d = decode(&datagram);
         assert_eq!(d.malformed, 0);
         assert_eq!(d.frames.len(), 2);
@@ -83,7 +72,11 @@ mod tests {
 
     #[test]
     fn malformed_truncated_and_random_datagrams_decode_to_nothing_without_panic() {
-        let good = v2_frame(&MavMessage::HEARTBEAT(HEARTBEAT_DATA::DEFAULT));
+        let good = frame(
+            MavlinkVersion::V2,
+            0,
+            &MavMessage::HEARTBEAT(HEARTBEAT_DATA::DEFAULT),
+        );
         let mut corrupt = good.clone();
         corrupt[12] ^= 0xFF;
         let cases: Vec<Vec<u8>> = vec![
