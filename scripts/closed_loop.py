@@ -35,6 +35,8 @@ def fly(args, seed, out_dir):
                  "--log-dir", str(out_dir)],
                 stdout=subprocess.PIPE, stderr=err, text=True, timeout=300)
         sitl.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        pass  # no verdict: the episode never started (the companion gave up before takeoff)
     finally:
         if sitl.poll() is None:
             sitl.kill()

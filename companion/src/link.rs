@@ -56,7 +56,10 @@ pub struct LinkConfig {
     pub heartbeat_timeout_s: f64,
     /// How long one try of a command waits for its COMMAND_ACK, seconds (MAVSDK: 0.5).
     pub command_timeout_s: f64,
-    /// Tries of a command before giving up (MAVSDK: 3).
+    /// Tries of a command before giving up (MAVSDK: 3). 5: on a link that loses 10 % of the
+    /// datagrams each way a try fails 19 % of the time (the command or its ACK), so 3 tries
+    /// fail a command in 1 of 150 and 5 in 1 of 4,000; the commands the flight sends (arm,
+    /// takeoff, mode) do no harm when repeated.
     pub command_tries: u32,
     /// System ids of the ground stations whose messages are accepted (QGroundControl's and
     /// MAVProxy's 255). Every other system but the autopilot's is dropped.
@@ -70,7 +73,7 @@ impl Default for LinkConfig {
             component_id: ONBOARD_COMPUTER_COMPONENT_ID,
             heartbeat_timeout_s: 3.0,
             command_timeout_s: 0.5,
-            command_tries: 3,
+            command_tries: 5,
             ground_station_ids: vec![255],
         }
     }
@@ -183,9 +186,12 @@ impl Telemetry {
     /// The vehicle as the observation needs it (level and still for what has not arrived).
     pub fn vehicle(&self) -> VehicleState {
         VehicleState {
-            attitude: self.attitude.as_ref().map_or(UnitQuaternion::identity(), |a| {
-                UnitQuaternion::from_euler_angles(a.roll.into(), a.pitch.into(), a.yaw.into())
-            }),
+            attitude: self
+                .attitude
+                .as_ref()
+                .map_or(UnitQuaternion::identity(), |a| {
+                    UnitQuaternion::from_euler_angles(a.roll.into(), a.pitch.into(), a.yaw.into())
+                }),
             velocity_ned_m_s: self.local_position.as_ref().map_or(Vector3::zeros(), |p| {
                 Vector3::new(p.vx.into(), p.vy.into(), p.vz.into())
             }),
