@@ -39,7 +39,8 @@ def hostile_to_sitl(mav, rng):
         mav.set_position_target_local_ned_encode(0, other_system, other_component, M.MAV_FRAME_LOCAL_NED, 3527,
                                                  0, 0, 0, rng.choice([NAN, 1e30, -50.0]), 40.0, -30.0,
                                                  0, 0, 0, 0, 0).pack(mav),
-        mav.set_mode_encode(other_system, 1, 6 << 16).pack(mav),
+        # SET_MODE names no component: only another system is another target.
+        mav.set_mode_encode(rng.choice([2, 7]), 1, 6 << 16).pack(mav),
         mav.param_set_encode(1, 1, b"MPC_XY_VEL_MAX", rng.choice([NAN, INF, 1e30, -5.0, 21.0]),
                              M.MAV_PARAM_TYPE_REAL32).pack(mav),
         mav.param_set_encode(1, 1, b"MPC_Z_VEL_MAX_DN", rng.choice([NAN, -INF, 1e9]),
