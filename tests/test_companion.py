@@ -355,25 +355,23 @@ def test_a_gcs_mode_change_is_respected(start_sitl, start_companion, gcs_for, tm
 
 
 @pytest.mark.skipif(not os.path.exists(LANDING_POLICY),
-                    reason=f"the shipped policy {LANDING_POLICY} does not exist yet (issue 4); "
+                    reason=f"the shipped policy {LANDING_POLICY} does not exist; "
                            "set LANDING_POLICY to fly another")
-def test_the_policy_lands_on_the_moving_ugv_in_scenario_a(start_sitl, start_companion, tmp_path):
-    """The closed loop over real UDP lands the shipped policy on the moving UGV. Measured: 2 of
-    these 3 seeds land per run (the loop runs on the wall clock, so which one fails varies; the
-    in-process evaluate gives 100 %, issue 5 tracks the gap), so the test asserts at least one
-    landing on the marker and that every flight ends with a clear outcome from both programs."""
-    landed = []
+@pytest.mark.parametrize("scenario", ["a", "b"])
+def test_the_policy_lands_on_the_moving_ugv(start_sitl, start_companion, tmp_path, scenario):
+    """The closed loop over real UDP lands the shipped policy on the moving UGV in every seeded
+    flight (evaluate: 100 % in a and b), and both programs report it: the companion exits 0
+    with outcome `landed`, sitl's verdict is a landing on the marker within 0.8 m."""
     for seed in (0, 1, 2):
-        s = start_sitl("--once", "--scenario", "a", "--seed", str(seed), connect=False)
+        s = start_sitl("--once", "--scenario", scenario, "--seed", str(seed), connect=False)
         run_dir = tmp_path / f"seed{seed}"
         run_dir.mkdir()
         c = start_companion(s.instance, run_dir, LANDING_POLICY)
         rc, summary = c.wait(wall(150))
-        assert summary is not None and summary.get("outcome"), (rc, c.stderr()[-3000:])
         assert s.proc.wait(timeout=wall(15)) == 0
         time.sleep(0.2)
         [event] = s.events
-        if rc == 0 and event["outcome"] == "success":
-            assert event["reason"] == "landed_on_marker" and event["landing_distance_m"] <= 0.8, event
-            landed.append(seed)
-    assert landed, "no seed of scenario a landed on the marker"
+        flight = f"scenario {scenario} seed {seed}: {event}, companion {rc} {summary}"
+        assert rc == 0 and summary["outcome"] == "landed", (flight, c.stderr()[-3000:])
+        assert event["outcome"] == "success" and event["reason"] == "landed_on_marker", flight
+        assert event["landing_distance_m"] <= 0.8, flight
