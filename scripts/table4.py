@@ -1,0 +1,57 @@
+"""Summarises the runs scripts/table4 wrote in DIR (ALGO-CURRICULUM-SEED.eval-SCENARIO.json, the
+training's metrics.csv) as a markdown table: per learner, the mean and the range over seeds."""
+
+import csv
+import json
+import statistics
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+NAMES = {("sac", "none"): "SAC", ("td3", "none"): "TD3", ("td3", "land-acl"): "TD3 + Land-ACL"}
+
+
+def spread(values, fmt):
+    values = [v for v in values if v is not None]
+    if not values:
+        return "-"
+    mean = fmt.format(statistics.fmean(values))
+    return mean if len(values) == 1 else f"{mean} ({fmt.format(min(values))}-{fmt.format(max(values))})"
+
+
+def main():
+    out = Path(sys.argv[1])
+    runs = defaultdict(list)
+    for path in sorted(out.glob("*.eval-b.json")):
+        name = path.name.removesuffix(".eval-b.json")
+        algo, rest = name.split("-", 1)
+        curriculum, seed = rest.rsplit("-", 1)
+        b = json.loads(path.read_text())
+        a = json.loads((out / f"{name}.eval-a.json").read_text())
+        with open(out / name / "metrics.csv") as f:
+            rows = [r for r in csv.DictReader(f) if r["phase"] == "train"]
+        runs[(algo, curriculum)].append({
+            "seed": seed, "a": a, "b": b,
+            "train_success": sum(int(r["success"]) for r in rows) / len(rows),
+            "wall_s": float(rows[-1]["wall_s"]) if rows else None,
+        })
+    print("| learner (preset fast, seeds) | b: success | b: landing distance m, mean (sigma) | "
+          "a: success | training episodes landed | training wall s |")
+    print("|---|---|---|---|---|---|")
+    for key, name in NAMES.items():
+        rs = runs.get(key)
+        if not rs:
+            continue
+        seeds = ", ".join(r["seed"] for r in rs)
+        dist = [r["b"]["landing_distance_m"]["mean"] for r in rs]
+        sigma = [r["b"]["landing_distance_m"]["std"] for r in rs]
+        print(f"| {name} ({seeds}) "
+              f"| {spread([100 * r['b']['success_rate'] for r in rs], '{:.0f} %')} "
+              f"| {spread(dist, '{:.3f}')} (sigma {spread(sigma, '{:.3f}')}) "
+              f"| {spread([100 * r['a']['success_rate'] for r in rs], '{:.0f} %')} "
+              f"| {spread([100 * r['train_success'] for r in rs], '{:.0f} %')} "
+              f"| {spread([r['wall_s'] for r in rs], '{:.0f}')} |")
+
+
+if __name__ == "__main__":
+    main()
