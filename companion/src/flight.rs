@@ -207,6 +207,7 @@ enum Phase {
     StartOffboard,
     Landing,
     Reacquire,
+    FinalDescent,
     Touchdown,
     Done,
 }
@@ -647,6 +648,7 @@ impl Flight {
                 on_ground: t.landed_state == Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND),
                 altitude_m,
                 distance_m,
+                range_m: t.range_m,
                 detected: period.as_ref().map(|p| p.detected),
                 action: period.as_ref().map(|p| p.action),
             };
@@ -664,12 +666,18 @@ impl Flight {
                     }
                     v
                 }
+                Decision::FinalDescent(v) => {
+                    if self.phase != Phase::FinalDescent {
+                        self.enter(Phase::FinalDescent);
+                    }
+                    v
+                }
                 Decision::Stop(stop) => return self.stop(stop, &offboard, &inputs, started_s),
             };
             if let Some(p) = period {
                 offboard.set_velocity_ned(velocity)?;
                 self.record(&p, Some(velocity), true)?;
-            } else if matches!(decision, Decision::Reacquire(_)) {
+            } else if matches!(decision, Decision::Reacquire(_) | Decision::FinalDescent(_)) {
                 offboard.set_velocity_ned(velocity)?;
             }
         }

@@ -94,6 +94,13 @@ pub struct FlightConfig {
     pub max_flight_s: f64,
     /// What aborts (marker lost, limits, time) hand over to.
     pub abort_action: AbortAction,
+    /// Final descent: once the rangefinder reads this close, metres (the gear stands 0.1 m
+    /// under it), the policy is done (training ends an episode at the touch) and the
+    /// companion descends at `final_descent_m_s` with the last horizontal command until PX4's
+    /// land detector says ON_GROUND; the marker is too close to see and is not waited for.
+    pub final_descent_range_m: f32,
+    /// Descent speed of the final descent, m/s.
+    pub final_descent_m_s: f32,
     /// A policy action beyond +-(1 + this) is out of contract (the actor ends in tanh).
     pub action_tolerance: f32,
     /// Preflight: frames must arrive at least at this fraction of the control rate.
@@ -127,6 +134,8 @@ impl Default for FlightConfig {
             max_distance_m: 60.0,
             max_flight_s: 90.0,
             abort_action: AbortAction::Land,
+            final_descent_range_m: 0.2,
+            final_descent_m_s: 0.5,
             action_tolerance: 1e-3,
             min_frame_rate_fraction: 0.9,
             preflight_frames_s: 2.0,
@@ -152,6 +161,8 @@ impl FlightConfig {
             ("max_altitude_m", f64::from(self.max_altitude_m)),
             ("max_distance_m", f64::from(self.max_distance_m)),
             ("max_flight_s", self.max_flight_s),
+            ("final_descent_range_m", f64::from(self.final_descent_range_m)),
+            ("final_descent_m_s", f64::from(self.final_descent_m_s)),
             ("preflight_frames_s", self.preflight_frames_s),
             ("heartbeat_wait_s", self.heartbeat_wait_s),
             ("offboard_confirm_s", self.offboard_confirm_s),
@@ -253,6 +264,8 @@ pub enum Decision {
     Policy([f32; 3]),
     /// Hold position and climb to reacquire the marker.
     Reacquire([f32; 3]),
+    /// Just above the surface: descend onto it with the last horizontal command.
+    FinalDescent([f32; 3]),
     Stop(Stop),
 }
 
@@ -267,6 +280,8 @@ pub struct Inputs {
     pub altitude_m: f32,
     /// Horizontal distance from home, metres.
     pub distance_m: f32,
+    /// The downward rangefinder's distance, metres; None out of range or not yet heard.
+    pub range_m: Option<f32>,
     /// Whether a frame was processed this period and found the marker; None: no frame.
     pub detected: Option<bool>,
     /// The policy's output for this period's frame; None: no frame this period.
@@ -343,6 +358,10 @@ impl Supervisor {
         if unseen_s > c.marker_lost_abort_s {
             return Decision::Stop(Stop::MarkerLost);
         }
+        if i.range_m.is_some_and(|r| r <= c.final_descent_range_m) {
+            let [north, east, _] = self.policy_velocity;
+            return Decision::FinalDescent([north, east, c.final_descent_m_s]);
+        }
         if let Some(action) = i.action {
             let Ok((velocity, raw)) = action else {
                 return Decision::Stop(Stop::BadAction);
@@ -382,6 +401,7 @@ mod tests {
             on_ground: false,
             altitude_m: 3.5,
             distance_m: 1.0,
+            range_m: Some(3.0),
             detected: Some(true),
             action: Some(Ok(([0.5, 0.0, 0.2], [0.1, 0.0, 0.2]))),
         }
@@ -469,6 +489,32 @@ mod tests {
         assert!(!s.is_reacquiring());
         assert!(matches!(s.decide(&lost(15.9, 4.0)), Decision::Reacquire(_)));
         assert_eq!(s.decide(&lost(16.1, 4.0)), Decision::Stop(Stop::MarkerLost));
+    }
+
+    #[test]
+    fn just_above_the_plate_the_final_descent_replaces_the_policy_and_the_marker_lost_hold() {
+        let c = FlightConfig::default();
+        let mut s = Supervisor::new(c.clone(), 0.0);
+        assert_eq!(s.decide(&inputs(0.1)), Decision::Policy([0.5, 0.0, 0.2]));
+        // 0.15 m over the plate, the marker unseen for 3 s (too close): no climb, no policy.
+        let low = Inputs {
+            range_m: Some(0.15),
+            detected: Some(false),
+            action: Some(Ok(([0.0, 0.0, -1.0], [0.0, 0.0, -1.0]))),
+            ..inputs(3.0)
+        };
+        assert_eq!(s.decide(&low), Decision::FinalDescent([0.5, 0.0, 0.5]));
+        // Out of range is no final descent; touchdown still stops the flight.
+        let high = Inputs {
+            range_m: None,
+            ..inputs(3.1)
+        };
+        assert!(matches!(s.decide(&high), Decision::Policy(_)));
+        let down = Inputs {
+            on_ground: true,
+            ..low
+        };
+        assert_eq!(s.decide(&down), Decision::Stop(Stop::Landed));
     }
 
     #[test]
