@@ -27,20 +27,24 @@ def fly(args, seed, out_dir):
             [str(TARGET / "sitl"), "--once", "--scenario", args.scenario, "--seed", str(seed),
              "--speed", str(args.speed), *args.sitl_args],
             stdout=events, stderr=log)
+    companion_stdout = ""
     try:
         with open(out_dir / "companion.stderr", "w") as err:
-            companion = subprocess.run(
+            companion_stdout = subprocess.run(
                 [str(TARGET / "companion"), "--mavlink", "udpin:127.0.0.1:14540",
                  "--camera", "udp:127.0.0.1:5600", "--policy", str(args.policy),
                  "--log-dir", str(out_dir)],
-                stdout=subprocess.PIPE, stderr=err, text=True, timeout=300)
+                stdout=subprocess.PIPE, stderr=err, text=True, timeout=300).stdout
+        # An episode the companion left unfinished (it exited in the air) never ends: no verdict.
         sitl.wait(timeout=60)
+    except subprocess.TimeoutExpired:  # the companion's or sitl's: no summary or no verdict
+        pass
     finally:
         if sitl.poll() is None:
             sitl.kill()
             sitl.wait()
     lines = [json.loads(line) for line in open(out_dir / "events.jsonl") if line.strip()]
-    summaries = [json.loads(line) for line in companion.stdout.splitlines() if line.strip()]
+    summaries = [json.loads(line) for line in companion_stdout.splitlines() if line.strip()]
     return (lines[-1] if lines else None), (summaries[-1] if summaries else None)
 
 

@@ -15,8 +15,8 @@ def spread(values, fmt):
     values = [v for v in values if v is not None]
     if not values:
         return "-"
-    mean = fmt.format(statistics.fmean(values))
-    return mean if len(values) == 1 else f"{mean} ({fmt.format(min(values))}-{fmt.format(max(values))})"
+    mean, low, high = (fmt.format(v) for v in (statistics.fmean(values), min(values), max(values)))
+    return mean if low == high else f"{mean} ({low}-{high})"
 
 
 def main():
@@ -26,6 +26,8 @@ def main():
         name = path.name.removesuffix(".eval-b.json")
         algo, rest = name.split("-", 1)
         curriculum, seed = rest.rsplit("-", 1)
+        if (algo, curriculum) not in NAMES:
+            continue
         b = json.loads(path.read_text())
         a = json.loads((out / f"{name}.eval-a.json").read_text())
         with open(out / name / "metrics.csv") as f:
