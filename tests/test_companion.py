@@ -337,7 +337,7 @@ def test_sitl_killed_the_companion_reports_the_lost_link_and_exits_non_zero(star
     rc, summary = c.wait(15)
     assert rc != 0
     assert summary["outcome"] == "link_lost", summary
-    assert "heartbeat lost" in summary["detail"]
+    assert "nothing heard" in summary["detail"]
     assert time.monotonic() - started < 3.0 + 5.0, "the watchdog's 3 s, and the exit"
     assert "companion: error: link_lost" in c.stderr()
 

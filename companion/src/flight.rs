@@ -79,9 +79,9 @@ pub struct FlyArgs {
     /// Landing time limit after OFFBOARD starts, seconds [default: 90].
     #[arg(long)]
     pub max_flight_s: Option<f64>,
-    /// The autopilot is lost after this long without its heartbeat, seconds [default: 3].
+    /// The autopilot is lost after this long without any message from it, seconds [default: 3].
     #[arg(long)]
-    pub heartbeat_timeout_s: Option<f64>,
+    pub autopilot_timeout_s: Option<f64>,
     /// Connect, check everything, run the pipeline and log the setpoints it would send; never
     /// arm, change the mode or send a setpoint or command.
     #[arg(long)]
@@ -143,8 +143,8 @@ impl FlyArgs {
             max_flight_s,
             dry_run_s
         );
-        if let Some(v) = self.heartbeat_timeout_s {
-            c.link.heartbeat_timeout_s = v;
+        if let Some(v) = self.autopilot_timeout_s {
+            c.link.autopilot_timeout_s = v;
         }
         if let Some(ids) = &self.gcs {
             c.link.ground_station_ids = ids.clone();
@@ -886,7 +886,7 @@ mod tests {
         let path = dir.join("flight.toml");
         std::fs::write(
             &path,
-            "takeoff_alt_m = 4.0\nmarker_lost_hold_s = 3.0\n[link]\nheartbeat_timeout_s = 2.0\n",
+            "takeoff_alt_m = 4.0\nmarker_lost_hold_s = 3.0\n[link]\nautopilot_timeout_s = 2.0\n",
         )
         .unwrap();
         let mut args = FlyArgs {
@@ -904,7 +904,7 @@ mod tests {
             max_altitude_m: None,
             max_distance_m: None,
             max_flight_s: None,
-            heartbeat_timeout_s: None,
+            autopilot_timeout_s: None,
             dry_run: false,
             dry_run_s: None,
             tlog: None,
@@ -916,7 +916,7 @@ mod tests {
         assert_eq!(c.takeoff_alt_m, 4.0);
         assert_eq!(c.marker_lost_hold_s, 1.5, "the flag wins");
         assert_eq!(c.abort_action, AbortAction::Return);
-        assert_eq!(c.link.heartbeat_timeout_s, 2.0);
+        assert_eq!(c.link.autopilot_timeout_s, 2.0);
         assert_eq!(c.link.ground_station_ids, [250, 255]);
         args.marker_lost_abort_s = Some(0.5);
         let e = args.flight_config().unwrap_err().to_string();

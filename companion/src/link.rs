@@ -52,8 +52,10 @@ pub struct LinkConfig {
     pub system_id: u8,
     /// Our component id (191, MAV_COMP_ID_ONBOARD_COMPUTER).
     pub component_id: u8,
-    /// The autopilot counts as lost after this long without its HEARTBEAT, seconds (MAVSDK: 3).
-    pub heartbeat_timeout_s: f64,
+    /// The autopilot counts as lost after this long without any message from it, seconds
+    /// (MAVSDK waits 3 s for a HEARTBEAT; its telemetry streams at 4-50 Hz, so 10 % loss drops
+    /// three heartbeats in a row once in ~1,000 s but never silences the whole link for 3 s).
+    pub autopilot_timeout_s: f64,
     /// How long one try of a command waits for its COMMAND_ACK, seconds (MAVSDK: 0.5).
     pub command_timeout_s: f64,
     /// Tries of a command before giving up (MAVSDK: 3).
@@ -68,7 +70,7 @@ impl Default for LinkConfig {
         Self {
             system_id: 1,
             component_id: ONBOARD_COMPUTER_COMPONENT_ID,
-            heartbeat_timeout_s: 3.0,
+            autopilot_timeout_s: 3.0,
             command_timeout_s: 0.5,
             command_tries: 3,
             ground_station_ids: vec![255],
@@ -83,8 +85,8 @@ pub enum LinkError {
     Address(#[from] crate::address::AddressError),
     #[error("no PX4 autopilot heartbeat (compid 1) within {0:.1} s")]
     NoAutopilot(f64),
-    #[error("autopilot heartbeat lost: none for {0:.1} s")]
-    HeartbeatLost(f64),
+    #[error("autopilot lost: nothing heard from it for {0:.1} s")]
+    AutopilotSilent(f64),
     #[error("the link failed: {0}")]
     Closed(String),
     #[error("cannot send {message}: {reason}")]
@@ -262,7 +264,8 @@ fn unix_us() -> u64 {
 #[derive(Default)]
 struct State {
     autopilot: Option<(u8, u8)>,
-    last_heartbeat: Option<Instant>,
+    /// When the autopilot was last heard (any message of its, from its address).
+    last_heard: Option<Instant>,
     telemetry: Telemetry,
     /// The newest COMMAND_ACK for each command id since it was last sent.
     acks: Vec<(MavCmd, MavResult)>,
@@ -478,8 +481,8 @@ impl Inner {
             return;
         }
         state.counts.from_autopilot += 1;
+        state.last_heard = Some(Instant::now());
         match message {
-            MavMessage::HEARTBEAT(_) => state.last_heartbeat = Some(Instant::now()),
             MavMessage::COMMAND_ACK(ack)
                 if ack.target_system == 0 || ack.target_system == self.config.system_id =>
             {
@@ -663,18 +666,18 @@ impl Link {
         }
     }
 
-    /// The watchdog: an error once the autopilot's heartbeat is older than the timeout, or the
-    /// link failed.
+    /// The watchdog: an error once the autopilot has been silent longer than the timeout, or
+    /// the link failed.
     pub fn check(&self) -> Result<(), LinkError> {
         let state = self.inner.state();
         if let Some(reason) = &state.closed {
             return Err(LinkError::Closed(reason.clone()));
         }
         let age_s = state
-            .last_heartbeat
+            .last_heard
             .map_or(0.0, |t| t.elapsed().as_secs_f64());
-        if age_s > self.inner.config.heartbeat_timeout_s {
-            return Err(LinkError::HeartbeatLost(age_s));
+        if age_s > self.inner.config.autopilot_timeout_s {
+            return Err(LinkError::AutopilotSilent(age_s));
         }
         Ok(())
     }
@@ -944,11 +947,11 @@ mod tests {
     /// A fake PX4 on a UDP socket: the link (udpin) locks onto it from its first heartbeat,
     /// ignores another system, answers commands, and its watchdog fires when it goes quiet.
     #[test]
-    fn locks_onto_px4_drops_strangers_acks_commands_and_watches_the_heartbeat() {
+    fn locks_onto_px4_drops_strangers_acks_commands_and_fires_when_it_goes_quiet() {
         let port = free_port();
         let address = MavlinkAddress::parse(&format!("udpin:127.0.0.1:{port}")).unwrap();
         let config = LinkConfig {
-            heartbeat_timeout_s: 0.6,
+            autopilot_timeout_s: 0.6,
             command_timeout_s: 0.2,
             ..LinkConfig::default()
         };
@@ -1045,7 +1048,38 @@ mod tests {
         responder.join().unwrap();
         // Silence: the watchdog fires after the timeout.
         std::thread::sleep(Duration::from_millis(800));
-        assert!(matches!(link.check(), Err(LinkError::HeartbeatLost(_))));
+        assert!(matches!(link.check(), Err(LinkError::AutopilotSilent(_))));
+        link.close();
+    }
+
+    /// Liveness is anything the locked autopilot says (its telemetry outlives a few lost
+    /// heartbeats); the same ids from another address keep nothing alive.
+    #[test]
+    fn the_autopilots_telemetry_keeps_the_link_alive_and_a_spoofers_does_not() {
+        let port = free_port();
+        let address = MavlinkAddress::parse(&format!("udpin:127.0.0.1:{port}")).unwrap();
+        let config = LinkConfig {
+            autopilot_timeout_s: 0.6,
+            ..LinkConfig::default()
+        };
+        let link = Link::open(&address, config, None, false, None).unwrap();
+        let to = format!("127.0.0.1:{port}");
+        let px4 = UdpSocket::bind("127.0.0.1:0").unwrap();
+        px4.send_to(&frame((1, 1), &px4_heartbeat(0x0304_0000, 29)), &to)
+            .unwrap();
+        link.wait_for_autopilot(Duration::from_secs(2)).unwrap();
+        let attitude = frame((1, 1), &MavMessage::ATTITUDE(ATTITUDE_DATA::DEFAULT));
+        for _ in 0..12 {
+            px4.send_to(&attitude, &to).unwrap();
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        link.check().expect("1.2 s of telemetry and no heartbeat: alive");
+        let spoofer = UdpSocket::bind("127.0.0.1:0").unwrap();
+        for _ in 0..8 {
+            spoofer.send_to(&attitude, &to).unwrap();
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        assert!(matches!(link.check(), Err(LinkError::AutopilotSilent(_))));
         link.close();
     }
 

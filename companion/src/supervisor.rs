@@ -167,7 +167,7 @@ impl FlightConfig {
             ("heartbeat_wait_s", self.heartbeat_wait_s),
             ("offboard_confirm_s", self.offboard_confirm_s),
             ("dry_run_s", self.dry_run_s),
-            ("link.heartbeat_timeout_s", self.link.heartbeat_timeout_s),
+            ("link.autopilot_timeout_s", self.link.autopilot_timeout_s),
             ("link.command_timeout_s", self.link.command_timeout_s),
         ];
         for (name, v) in positive {
