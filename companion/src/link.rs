@@ -58,7 +58,9 @@ pub struct LinkConfig {
     pub autopilot_timeout_s: f64,
     /// How long one try of a command waits for its COMMAND_ACK, seconds (MAVSDK: 0.5).
     pub command_timeout_s: f64,
-    /// Tries of a command before giving up (MAVSDK: 3).
+    /// Tries of a command before giving up (MAVSDK: 3; at 10 % loss each way a try fails 19 %
+    /// of the time, so 3 tries lose one command of 150 and a flight sends four or more; 5 lose
+    /// one of 4,000).
     pub command_tries: u32,
     /// System ids of the ground stations whose messages are accepted (QGroundControl's and
     /// MAVProxy's 255). Every other system but the autopilot's is dropped.
@@ -72,7 +74,7 @@ impl Default for LinkConfig {
             component_id: ONBOARD_COMPUTER_COMPONENT_ID,
             autopilot_timeout_s: 3.0,
             command_timeout_s: 0.5,
-            command_tries: 3,
+            command_tries: 5,
             ground_station_ids: vec![255],
         }
     }
