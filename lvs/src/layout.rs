@@ -142,23 +142,14 @@ impl Observer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::track::tests::camera;
     use nalgebra::{UnitQuaternion, Vector3};
-
-    fn camera() -> Pinhole {
-        Pinhole {
-            width_px: 320,
-            height_px: 240,
-            fov_deg: 120.0,
-        }
-    }
 
     #[test]
     fn names_round_trip_and_lengths_match_what_observe_builds() {
         let lvs = LvsOutput {
             state: [0.5; STATE_LEN],
-            detection: None,
-            frames_since_detection: 3,
-            tracked: false,
+            ..LvsOutput::lost_for(3)
         };
         let vehicle = VehicleState {
             attitude: UnitQuaternion::identity(),
@@ -188,30 +179,15 @@ mod tests {
             velocity_ned_m_s: Vector3::zeros(),
             range_m: Some(2.0),
         };
-        let mut lvs = LvsOutput {
-            state: [0.0; STATE_LEN],
-            detection: None,
-            frames_since_detection: 0,
-            tracked: false,
-        };
         let mut obs = Vec::new();
-        observer.observe(&lvs, &vehicle, &mut obs);
+        observer.observe(&LvsOutput::lost_for(0), &vehicle, &mut obs);
         assert_eq!(obs[13..], [0.0, 0.0, 0.0, 0.0, UNSEEN_CAP_S], "never seen");
         // The marker 1 m east (the right edge of a 120 deg camera is 60 deg off, 2 m down).
         let right_px = 159.5 + camera().focal_length_px() as f32 / 2.0;
-        lvs.detection = Some(crate::Detection {
-            corners_px: [[0.0; 2]; 4],
-            bbox_px: [0.0; 4],
-            center_px: [right_px, 119.5],
-            matches: 40,
-            inliers: 30,
-            confidence: 0.8,
-        });
-        observer.observe(&lvs, &vehicle, &mut obs);
+        observer.observe(&LvsOutput::found_at([right_px, 119.5]), &vehicle, &mut obs);
         assert!((obs[14] - 1.0).abs() < 1e-5 && obs[13].abs() < 1e-6, "{obs:?}");
         assert_eq!(obs[15..], [0.0, 0.0, 0.0], "first sighting: UGV still, seen now");
-        lvs.detection = None;
-        lvs.frames_since_detection = 4;
+        let lvs = LvsOutput::lost_for(4);
         observer.observe(&lvs, &vehicle, &mut obs);
         assert!((obs[17] - 0.4).abs() < 1e-6, "{obs:?}");
         observer.reset();

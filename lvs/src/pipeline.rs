@@ -30,6 +30,36 @@ pub struct LvsOutput {
     pub tracked: bool,
 }
 
+impl LvsOutput {
+    /// A frame in which the marker was found centred at `center_px` (30 inliers of 40 matches,
+    /// an empty state): for the tests of what consumes the LVS.
+    pub fn found_at(center_px: [f32; 2]) -> Self {
+        Self {
+            state: [0.0; STATE_LEN],
+            detection: Some(Detection {
+                corners_px: [[0.0; 2]; 4],
+                bbox_px: [0.0; 4],
+                center_px,
+                matches: 40,
+                inliers: 30,
+                confidence: 0.8,
+            }),
+            frames_since_detection: 0,
+            tracked: true,
+        }
+    }
+
+    /// A frame `frames` after the last one that found the marker, itself finding nothing.
+    pub fn lost_for(frames: u32) -> Self {
+        Self {
+            detection: None,
+            frames_since_detection: frames,
+            tracked: false,
+            ..Self::found_at([0.0; 2])
+        }
+    }
+}
+
 /// The LVS with its per-flight memory (the previous detection, ghosting history, last state
 /// with the UGV).
 pub struct LandingVisionSystem {

@@ -176,32 +176,15 @@ impl MarkerTrack {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
-    use crate::Detection;
 
-    /// The pixel coordinates below are for this 320x240, 120 deg camera.
-    fn camera() -> Pinhole {
+    /// The pixel coordinates of the tests are for this 320x240, 120 deg camera.
+    pub(crate) fn camera() -> Pinhole {
         Pinhole {
             width_px: 320,
             height_px: 240,
             fov_deg: 120.0,
-        }
-    }
-
-    fn seen_at(center_px: [f32; 2]) -> LvsOutput {
-        LvsOutput {
-            state: [0.0; 9],
-            detection: Some(Detection {
-                corners_px: [[0.0; 2]; 4],
-                bbox_px: [0.0; 4],
-                center_px,
-                matches: 40,
-                inliers: 30,
-                confidence: 0.8,
-            }),
-            frames_since_detection: 0,
-            tracked: true,
         }
     }
 
@@ -247,15 +230,11 @@ mod tests {
     #[test]
     fn learns_the_ugv_velocity_and_predicts_while_the_marker_is_unseen() {
         let mut track = MarkerTrack::new(TrackParams::default(), camera(), 0.1);
-        let unseen = LvsOutput {
-            detection: None,
-            frames_since_detection: 1,
-            ..seen_at([0.0, 0.0])
-        };
+        let unseen = LvsOutput::lost_for(1);
         track.update(&unseen, &level(0.0, 2.0));
         assert_eq!(track.estimate(), None, "nothing before the first sighting");
         // The marker stays centred under a UAV flying 0.5 m/s north: the UGV moves with it.
-        let centred = seen_at([159.5, 119.5]);
+        let centred = LvsOutput::found_at([159.5, 119.5]);
         for _ in 0..60 {
             track.update(&centred, &level(0.5, 2.0));
         }

@@ -153,30 +153,6 @@ mod tests {
         PidController::new(PidParams::default(), camera, [2.0, 2.0, 1.0], 0.1)
     }
 
-    fn seen_at(center_px: [f32; 2]) -> LvsOutput {
-        LvsOutput {
-            state: [0.0; 9],
-            detection: Some(lvs::Detection {
-                corners_px: [[0.0; 2]; 4],
-                bbox_px: [0.0; 4],
-                center_px,
-                matches: 40,
-                inliers: 30,
-                confidence: 0.8,
-            }),
-            frames_since_detection: 0,
-            tracked: true,
-        }
-    }
-
-    fn lost(frames: u32) -> LvsOutput {
-        LvsOutput {
-            detection: None,
-            frames_since_detection: frames,
-            ..seen_at([0.0, 0.0])
-        }
-    }
-
     fn vehicle(velocity_north_m_s: f64, range_m: Option<f64>) -> VehicleState {
         VehicleState {
             attitude: UnitQuaternion::identity(),
@@ -189,24 +165,24 @@ mod tests {
     fn descends_when_centred_chases_when_off_and_searches_when_lost() {
         let mut pid = controller();
         let still = vehicle(0.0, Some(2.0));
-        let centred = pid.act(&seen_at([159.5, 119.5]), &still);
+        let centred = pid.act(&LvsOutput::found_at([159.5, 119.5]), &still);
         assert_eq!(centred, [0.0, 0.0, 0.6], "steady descent");
         pid.reset();
         // The marker ahead: fly forward, do not descend.
-        let ahead = pid.act(&seen_at([159.5, 40.0]), &still);
+        let ahead = pid.act(&LvsOutput::found_at([159.5, 40.0]), &still);
         assert!(
             ahead[0] > 0.3 && ahead[1].abs() < 1e-6 && ahead[2] == 0.0,
             "{ahead:?}"
         );
         // Lost for one frame: the track predicts (the UAV is still, so the same offset), the
         // vertical command stays; then back to 2.5 m, and down when out of range.
-        assert_eq!(pid.act(&lost(1), &still), ahead);
-        let searching = pid.act(&lost(3), &still);
+        assert_eq!(pid.act(&LvsOutput::lost_for(1), &still), ahead);
+        let searching = pid.act(&LvsOutput::lost_for(3), &still);
         assert!(
             (searching[0] - ahead[0]).abs() < 1e-6 && searching[2] < 0.0,
             "climbs from 2.0 to 2.5 m: {searching:?}"
         );
-        assert!(pid.act(&lost(4), &vehicle(0.0, None))[2] > 0.0, "out of range: descends");
+        assert!(pid.act(&LvsOutput::lost_for(4), &vehicle(0.0, None))[2] > 0.0, "out of range: descends");
     }
 
     #[test]
@@ -216,7 +192,7 @@ mod tests {
         let moving = vehicle(0.5, Some(2.0));
         let mut action = [0.0; 3];
         for _ in 0..60 {
-            action = pid.act(&seen_at([159.5, 119.5]), &moving);
+            action = pid.act(&LvsOutput::found_at([159.5, 119.5]), &moving);
         }
         assert!(
             (action[0] - 0.25).abs() < 0.01 && action[1].abs() < 1e-6 && action[2] == 0.6,
@@ -224,12 +200,12 @@ mod tests {
         );
         // Lost 0.3 m above the plate while centred: the descent goes on at the UGV's velocity;
         // lost at 2 m, it climbs to search.
-        let committed = pid.act(&lost(5), &vehicle(0.5, Some(0.3)));
+        let committed = pid.act(&LvsOutput::lost_for(5), &vehicle(0.5, Some(0.3)));
         assert!(
             (committed[0] - 0.25).abs() < 0.01 && committed[2] == 0.6,
             "{committed:?}"
         );
-        let searching = pid.act(&lost(6), &moving);
+        let searching = pid.act(&LvsOutput::lost_for(6), &moving);
         assert!(searching[2] < 0.0, "{searching:?}");
     }
 }
