@@ -716,21 +716,31 @@ impl Flight {
                 self.enter(Phase::Touchdown);
                 offboard.set_velocity_ned([0.0; 3])?;
                 offboard.stop_streaming();
-                if let Err(e) = self.link.disarm(false) {
-                    tracing::warn!(error = %e, "disarm refused: waiting for the autopilot's auto-disarm");
-                }
+                let acknowledged = match self.link.disarm(false) {
+                    Ok(()) => true,
+                    Err(e) => {
+                        tracing::warn!(error = %e, "disarm refused: waiting for the autopilot's auto-disarm");
+                        false
+                    }
+                };
                 let disarm_timeout_s = c.disarm_timeout_s;
                 match self
-                    .wait_autopilot(disarm_timeout_s, |t| t.heartbeat.is_some_and(|h| !h.armed))?
+                    .wait_autopilot(disarm_timeout_s, |t| t.heartbeat.is_some_and(|h| !h.armed))
                 {
-                    Some(_) => "touchdown, disarmed".to_string(),
-                    None => {
+                    Ok(Some(_)) => "touchdown, disarmed".to_string(),
+                    // PX4 acknowledges ARM_DISARM once done; an autopilot that goes quiet or
+                    // loses the heartbeats that would show it has still disarmed.
+                    Ok(None) | Err(LinkError::AutopilotSilent(_)) if acknowledged => {
+                        "touchdown, disarm acknowledged (no disarmed heartbeat heard)".to_string()
+                    }
+                    Ok(None) => {
                         return Ok(self.summary(
                             "landed_not_disarmed",
                             format!("still armed {disarm_timeout_s} s after touchdown"),
                             started_s,
                         ))
                     }
+                    Err(e) => return Err(e.into()),
                 }
             }
             Stop::Yielded => {
