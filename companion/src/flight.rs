@@ -79,9 +79,9 @@ pub struct FlyArgs {
     /// Landing time limit after OFFBOARD starts, seconds [default: 90].
     #[arg(long)]
     pub max_flight_s: Option<f64>,
-    /// The autopilot is lost after this long without its heartbeat, seconds [default: 3].
+    /// The autopilot is lost after this long without any message from it, seconds [default: 3].
     #[arg(long)]
-    pub heartbeat_timeout_s: Option<f64>,
+    pub autopilot_timeout_s: Option<f64>,
     /// Connect, check everything, run the pipeline and log the setpoints it would send; never
     /// arm, change the mode or send a setpoint or command.
     #[arg(long)]
@@ -143,8 +143,8 @@ impl FlyArgs {
             max_flight_s,
             dry_run_s
         );
-        if let Some(v) = self.heartbeat_timeout_s {
-            c.link.heartbeat_timeout_s = v;
+        if let Some(v) = self.autopilot_timeout_s {
+            c.link.autopilot_timeout_s = v;
         }
         if let Some(ids) = &self.gcs {
             c.link.ground_station_ids = ids.clone();
@@ -221,6 +221,7 @@ enum Phase {
     StartOffboard,
     Landing,
     Reacquire,
+    FinalDescent,
     Touchdown,
     Done,
 }
@@ -662,6 +663,7 @@ impl Flight {
                 on_ground: t.landed_state == Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND),
                 altitude_m,
                 distance_m,
+                range_m: t.range_m,
                 detected: period.as_ref().map(|p| p.detected),
                 action: period.as_ref().map(|p| p.action),
             };
@@ -679,12 +681,18 @@ impl Flight {
                     }
                     v
                 }
+                Decision::FinalDescent(v) => {
+                    if self.phase != Phase::FinalDescent {
+                        self.enter(Phase::FinalDescent);
+                    }
+                    v
+                }
                 Decision::Stop(stop) => return self.stop(stop, &offboard, &inputs, started_s),
             };
             if let Some(p) = period {
                 offboard.set_velocity_ned(velocity)?;
                 self.record(&p, Some(velocity), true)?;
-            } else if matches!(decision, Decision::Reacquire(_)) {
+            } else if matches!(decision, Decision::Reacquire(_) | Decision::FinalDescent(_)) {
                 offboard.set_velocity_ned(velocity)?;
             }
         }
@@ -708,21 +716,31 @@ impl Flight {
                 self.enter(Phase::Touchdown);
                 offboard.set_velocity_ned([0.0; 3])?;
                 offboard.stop_streaming();
-                if let Err(e) = self.link.disarm(false) {
-                    tracing::warn!(error = %e, "disarm refused: waiting for the autopilot's auto-disarm");
-                }
+                let acknowledged = match self.link.disarm(false) {
+                    Ok(()) => true,
+                    Err(e) => {
+                        tracing::warn!(error = %e, "disarm refused: waiting for the autopilot's auto-disarm");
+                        false
+                    }
+                };
                 let disarm_timeout_s = c.disarm_timeout_s;
                 match self
-                    .wait_autopilot(disarm_timeout_s, |t| t.heartbeat.is_some_and(|h| !h.armed))?
+                    .wait_autopilot(disarm_timeout_s, |t| t.heartbeat.is_some_and(|h| !h.armed))
                 {
-                    Some(_) => "touchdown, disarmed".to_string(),
-                    None => {
+                    Ok(Some(_)) => "touchdown, disarmed".to_string(),
+                    // PX4 acknowledges ARM_DISARM once done; an autopilot that goes quiet or
+                    // loses the heartbeats that would show it has still disarmed.
+                    Ok(None) | Err(LinkError::AutopilotSilent(_)) if acknowledged => {
+                        "touchdown, disarm acknowledged (no disarmed heartbeat heard)".to_string()
+                    }
+                    Ok(None) => {
                         return Ok(self.summary(
                             "landed_not_disarmed",
                             format!("still armed {disarm_timeout_s} s after touchdown"),
                             started_s,
                         ))
                     }
+                    Err(e) => return Err(e.into()),
                 }
             }
             Stop::Yielded => {
@@ -878,7 +896,7 @@ mod tests {
         let path = dir.join("flight.toml");
         std::fs::write(
             &path,
-            "takeoff_alt_m = 4.0\nmarker_lost_hold_s = 3.0\n[link]\nheartbeat_timeout_s = 2.0\n",
+            "takeoff_alt_m = 4.0\nmarker_lost_hold_s = 3.0\n[link]\nautopilot_timeout_s = 2.0\n",
         )
         .unwrap();
         let mut args = FlyArgs {
@@ -896,7 +914,7 @@ mod tests {
             max_altitude_m: None,
             max_distance_m: None,
             max_flight_s: None,
-            heartbeat_timeout_s: None,
+            autopilot_timeout_s: None,
             dry_run: false,
             dry_run_s: None,
             tlog: None,
@@ -908,7 +926,7 @@ mod tests {
         assert_eq!(c.takeoff_alt_m, 4.0);
         assert_eq!(c.marker_lost_hold_s, 1.5, "the flag wins");
         assert_eq!(c.abort_action, AbortAction::Return);
-        assert_eq!(c.link.heartbeat_timeout_s, 2.0);
+        assert_eq!(c.link.autopilot_timeout_s, 2.0);
         assert_eq!(c.link.ground_station_ids, [250, 255]);
         args.marker_lost_abort_s = Some(0.5);
         let e = args.flight_config().unwrap_err().to_string();
