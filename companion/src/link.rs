@@ -187,12 +187,9 @@ impl Telemetry {
     /// The vehicle as the observation needs it (level and still for what has not arrived).
     pub fn vehicle(&self) -> VehicleState {
         VehicleState {
-            attitude: self
-                .attitude
-                .as_ref()
-                .map_or(UnitQuaternion::identity(), |a| {
-                    UnitQuaternion::from_euler_angles(a.roll.into(), a.pitch.into(), a.yaw.into())
-                }),
+            attitude: self.attitude.as_ref().map_or(UnitQuaternion::identity(), |a| {
+                UnitQuaternion::from_euler_angles(a.roll.into(), a.pitch.into(), a.yaw.into())
+            }),
             velocity_ned_m_s: self.local_position.as_ref().map_or(Vector3::zeros(), |p| {
                 Vector3::new(p.vx.into(), p.vy.into(), p.vz.into())
             }),
