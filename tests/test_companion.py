@@ -7,6 +7,7 @@ over the marker and the failsafe tests see only what they inject). The landing t
 shipped policy, `LANDING_POLICY` or models/land-acl-td3.onnx, and are skipped until it exists.
 """
 
+import csv
 import json
 import os
 import socket
@@ -20,7 +21,7 @@ import pytest
 from onnx import numpy_helper
 from pymavlink import mavutil
 
-from conftest import COMPANION_BIN, HOLD, LAND, OFFBOARD, ROOT, M, wall
+from conftest import COMPANION_BIN, HOLD, LAND, OFFBOARD, ROOT, RTL, M, wall
 from test_policy import assert_one_error_line, export_random
 
 LANDING_POLICY = os.environ.get("LANDING_POLICY", str(ROOT / "models" / "land-acl-td3.onnx"))
@@ -329,6 +330,31 @@ def test_camera_stream_cut_mid_flight_engages_the_marker_lost_failsafe(start_sit
     assert summary["frames_processed"] > 0 and summary["detections"] > 0, "flown on the marker before the cut"
 
 
+@pytest.mark.skipif(not os.path.exists(LANDING_POLICY), reason=f"no policy at {LANDING_POLICY}")
+def test_a_frozen_camera_is_no_fresh_frame_and_engages_the_marker_lost_failsafe(start_sitl, start_companion,
+                                                                              tmp_path):
+    """sitl freezes its camera 1 s into the landing: it resends its last frame (same sequence
+    number, timestamp and pixels) at the frame rate. The companion must not take a resent frame
+    for a new one: it processes no frame twice, flies on without fresh frames only for T1, then
+    hands over to Land (T2), and both programs report it."""
+    s = start_sitl("--once", "--scenario", "a", "--seed", "0", "--camera-freeze-s", "60",
+                   "--camera-freeze-after-s", "1", connect=False)
+    c = start_companion(s.instance, tmp_path, LANDING_POLICY, "--marker-lost-hold-s", "1",
+                        "--marker-lost-abort-s", "4")
+    rc, summary = c.wait(wall(120))
+    assert s.proc.wait(timeout=wall(60)) == 0, "sitl judged the episode (the Land) and exited"
+    time.sleep(0.2)
+    [event] = s.events
+    log = c.stderr()
+    assert rc != 0 and summary["outcome"] in ("marker_lost", "marker_not_found"), (summary, log[-3000:])
+    assert "handed over to Land" in summary["detail"], summary
+    assert event["faults"]["camera"]["frozen"] > 10, event["faults"]
+    with open(c.dir / "frames.csv") as f:
+        sequences = [int(row["frame_seq"]) for row in csv.DictReader(f)]
+    assert sequences and all(a < b for a, b in zip(sequences, sequences[1:])), \
+        "no frame processed twice: the resent frames were not taken for fresh ones"
+
+
 def test_sitl_killed_the_companion_reports_the_lost_link_and_exits_non_zero(start_sitl, start_companion, gcs_for,
                                                                            tmp_path, hover_policy):
     s, gcs, c = fly_to_offboard(start_sitl, start_companion, gcs_for, tmp_path, hover_policy)
@@ -340,6 +366,22 @@ def test_sitl_killed_the_companion_reports_the_lost_link_and_exits_non_zero(star
     assert "nothing heard" in summary["detail"]
     assert time.monotonic() - started < 3.0 + 5.0, "the watchdog's 3 s, and the exit"
     assert "companion: error: link_lost" in c.stderr()
+
+
+def test_companion_killed_sitl_reaches_px4s_offboard_loss_failsafe_and_says_so(start_sitl, start_companion,
+                                                                             gcs_for, tmp_path, hover_policy):
+    """The link cut from the other side: the companion dies mid-OFFBOARD, its setpoints stop,
+    and after COM_OF_LOSS_T PX4's failsafe (NAV_RCL_ACT: Return) takes over and says so."""
+    s, gcs, c = fly_to_offboard(start_sitl, start_companion, gcs_for, tmp_path, hover_policy)
+    c.proc.kill()
+    text = None
+    deadline = time.monotonic() + wall(6)
+    while text is None and time.monotonic() < deadline:
+        m = gcs.mav.recv_match(type="STATUSTEXT", blocking=True, timeout=0.1)
+        if m is not None and m.get_srcSystem() == 1 and m.text.startswith("Failsafe"):
+            text = m
+    assert text is not None, "sitl announced no failsafe after the setpoints stopped"
+    assert gcs.wait_mode(RTL, sim_timeout_s=3) is not None, "NAV_RCL_ACT: Return"
 
 
 @pytest.mark.parametrize("mode", [HOLD, POSCTL], ids=["hold", "posctl"])
