@@ -8,6 +8,7 @@ and `--once` exits), until --max-flight-s ends it with Land: a known end (`fligh
 a believed fake ON_GROUND (`landed`) or a fake mode (`yielded`) would change."""
 
 import re
+import socket
 import subprocess
 import threading
 import time
@@ -15,7 +16,7 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from conftest import M, wall
+from conftest import M, _instances, wall
 from test_companion import hover_policy, random_policy, start_companion  # noqa: F401
 from test_policy import assert_one_error_line
 from test_signing import KEY, WRONG_KEY, encoder, key_file
@@ -160,3 +161,44 @@ def test_strangers_and_spoofers_do_not_change_what_the_companion_does_and_are_co
     assert log.count("message from another system or component dropped") <= sent.bit_length() + 1
     assert s.proc.wait(timeout=wall(30)) == 0
     assert len(s.events) == 1, "sitl judged the episode the companion handed over to Land"
+
+
+def test_pymavlink_as_the_autopilot_verifies_every_frame_the_keyed_companion_signs(start_companion, tmp_path,
+                                                                                    hover_policy):  # noqa: F811
+    """An independent implementation checks the companion's signatures: pymavlink plays the PX4
+    autopilot with the same key, its signed heartbeats lock the companion on, and every frame the
+    companion sends back must pass pymavlink's signature check (none unsigned, none bad)."""
+    instance = next(_instances)
+    c = start_companion(instance, tmp_path, hover_policy, "--signing-key", str(key_file(tmp_path)),
+                        env={"RUST_LOG": "info"})
+    px4 = mavutil.mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    px4.signing.secret_key = KEY
+    px4.signing.sign_outgoing = True
+    px4.signing.link_id = 1
+    px4.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+    px4.robust_parsing = True
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.1)
+    verified, errors = [], []
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline and len(verified) < 3:
+        heartbeat = px4.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 29, 0x0304_0000,
+                                         M.MAV_STATE_STANDBY)
+        sock.sendto(heartbeat.pack(px4), ("127.0.0.1", 14540 + instance))
+        try:
+            data = sock.recv(4096)
+        except socket.timeout:
+            continue
+        try:
+            for m in px4.parse_buffer(data) or []:
+                if m.get_type() != "BAD_DATA":
+                    verified.append(m.get_type())
+        except Exception as e:  # pymavlink raises on a frame whose signature fails
+            errors.append(str(e))
+    sock.close()
+    c.close()
+    assert verified and "HEARTBEAT" in verified, (verified, errors, c.stderr()[-2000:])
+    assert not errors, errors
+    assert px4.signing.goodsig_count >= len(verified)
+    assert px4.signing.badsig_count == 0 and px4.signing.reject_count == 0
