@@ -97,10 +97,6 @@ impl Observer {
         }
     }
 
-    pub fn layout(&self) -> ObservationLayout {
-        self.layout
-    }
-
     /// Forgets the flight (the track).
     pub fn reset(&mut self) {
         self.track.reset();
@@ -139,6 +135,7 @@ impl Observer {
         out.push(unseen_s);
     }
 }
+
 #[cfg(test)]
 mod tests {
     use super::*;
