@@ -66,8 +66,7 @@ impl ControlStep {
     /// Runs the period on `frame` with what PX4 says of the vehicle now.
     pub fn step(&mut self, frame: &GrayImage, vehicle: &VehicleState) -> Step {
         let lvs = self.lvs.process(frame);
-        self.observer
-            .observe(&lvs, vehicle, &mut self.observation);
+        self.observer.observe(&lvs, vehicle, &mut self.observation);
         let action = self.policy.act(&self.observation);
         let velocity_ned_m_s = action
             .as_ref()

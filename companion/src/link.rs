@@ -187,9 +187,12 @@ impl Telemetry {
     /// The vehicle as the observation needs it (level and still for what has not arrived).
     pub fn vehicle(&self) -> VehicleState {
         VehicleState {
-            attitude: self.attitude.as_ref().map_or(UnitQuaternion::identity(), |a| {
-                UnitQuaternion::from_euler_angles(a.roll.into(), a.pitch.into(), a.yaw.into())
-            }),
+            attitude: self
+                .attitude
+                .as_ref()
+                .map_or(UnitQuaternion::identity(), |a| {
+                    UnitQuaternion::from_euler_angles(a.roll.into(), a.pitch.into(), a.yaw.into())
+                }),
             velocity_ned_m_s: self.local_position.as_ref().map_or(Vector3::zeros(), |p| {
                 Vector3::new(p.vx.into(), p.vy.into(), p.vz.into())
             }),
@@ -675,9 +678,7 @@ impl Link {
         if let Some(reason) = &state.closed {
             return Err(LinkError::Closed(reason.clone()));
         }
-        let age_s = state
-            .last_heard
-            .map_or(0.0, |t| t.elapsed().as_secs_f64());
+        let age_s = state.last_heard.map_or(0.0, |t| t.elapsed().as_secs_f64());
         if age_s > self.inner.config.autopilot_timeout_s {
             return Err(LinkError::AutopilotSilent(age_s));
         }
@@ -1075,7 +1076,8 @@ mod tests {
             px4.send_to(&attitude, &to).unwrap();
             std::thread::sleep(Duration::from_millis(100));
         }
-        link.check().expect("1.2 s of telemetry and no heartbeat: alive");
+        link.check()
+            .expect("1.2 s of telemetry and no heartbeat: alive");
         let spoofer = UdpSocket::bind("127.0.0.1:0").unwrap();
         for _ in 0..8 {
             spoofer.send_to(&attitude, &to).unwrap();

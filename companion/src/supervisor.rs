@@ -161,7 +161,10 @@ impl FlightConfig {
             ("max_altitude_m", f64::from(self.max_altitude_m)),
             ("max_distance_m", f64::from(self.max_distance_m)),
             ("max_flight_s", self.max_flight_s),
-            ("final_descent_range_m", f64::from(self.final_descent_range_m)),
+            (
+                "final_descent_range_m",
+                f64::from(self.final_descent_range_m),
+            ),
             ("final_descent_m_s", f64::from(self.final_descent_m_s)),
             ("preflight_frames_s", self.preflight_frames_s),
             ("heartbeat_wait_s", self.heartbeat_wait_s),

@@ -182,8 +182,15 @@ mod tests {
         // The marker 1 m east (the right edge of a 120 deg camera is 60 deg off, 2 m down).
         let right_px = 159.5 + camera().focal_length_px() as f32 / 2.0;
         observer.observe(&LvsOutput::found_at([right_px, 119.5]), &vehicle, &mut obs);
-        assert!((obs[14] - 1.0).abs() < 1e-5 && obs[13].abs() < 1e-6, "{obs:?}");
-        assert_eq!(obs[15..], [0.0, 0.0, 0.0], "first sighting: UGV still, seen now");
+        assert!(
+            (obs[14] - 1.0).abs() < 1e-5 && obs[13].abs() < 1e-6,
+            "{obs:?}"
+        );
+        assert_eq!(
+            obs[15..],
+            [0.0, 0.0, 0.0],
+            "first sighting: UGV still, seen now"
+        );
         let lvs = LvsOutput::lost_for(4);
         observer.observe(&lvs, &vehicle, &mut obs);
         assert!((obs[17] - 0.4).abs() < 1e-6, "{obs:?}");

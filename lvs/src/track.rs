@@ -201,23 +201,33 @@ pub(crate) mod tests {
         let cam = camera();
         let level = UnitQuaternion::identity();
         // The principal point (pixel centres at integer coordinates) is straight below.
-        let centre = cam.offset_ned_m([159.5, 119.5], &level, 2.0).expect("below");
+        let centre = cam
+            .offset_ned_m([159.5, 119.5], &level, 2.0)
+            .expect("below");
         assert!(centre.norm() < 1e-12, "{centre}");
         // The right edge of a 120 deg camera is 60 deg off the axis; image up is forward.
-        let right = cam.offset_ned_m([319.5, 119.5], &level, 2.0).expect("below");
+        let right = cam
+            .offset_ned_m([319.5, 119.5], &level, 2.0)
+            .expect("below");
         assert!(
             (right - Vector2::new(0.0, 2.0 * 3f64.sqrt())).norm() < 1e-9,
             "{right}"
         );
         let f = cam.focal_length_px() as f32;
-        let ahead = cam.offset_ned_m([159.5, 119.5 - f], &level, 2.0).expect("below");
+        let ahead = cam
+            .offset_ned_m([159.5, 119.5 - f], &level, 2.0)
+            .expect("below");
         assert!((ahead - Vector2::new(2.0, 0.0)).norm() < 1e-6, "{ahead}");
         // Facing east, forward is east; pitched nose-up 10 deg, the axis looks 10 deg ahead.
         let east = UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2);
-        let ahead = cam.offset_ned_m([159.5, 119.5 - f], &east, 2.0).expect("below");
+        let ahead = cam
+            .offset_ned_m([159.5, 119.5 - f], &east, 2.0)
+            .expect("below");
         assert!((ahead - Vector2::new(0.0, 2.0)).norm() < 1e-6, "{ahead}");
         let pitched = UnitQuaternion::from_euler_angles(0.0, 10f64.to_radians(), 0.0);
-        let axis = cam.offset_ned_m([159.5, 119.5], &pitched, 2.0).expect("below");
+        let axis = cam
+            .offset_ned_m([159.5, 119.5], &pitched, 2.0)
+            .expect("below");
         assert!(
             (axis.x - 2.0 * 10f64.to_radians().tan()).abs() < 1e-9,
             "{axis}"

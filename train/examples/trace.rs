@@ -68,7 +68,9 @@ fn run(args: Args) -> Result<(), String> {
             "{:.2},{:.3},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{:.3},{:.3},{:.3}",
             world.t_s() - start_s,
             -uav.position_ned_m.z,
-            world.rangefinder_m().map_or("".into(), |r| format!("{r:.3}")),
+            world
+                .rangefinder_m()
+                .map_or("".into(), |r| format!("{r:.3}")),
             offset.x,
             offset.y,
             uav.velocity_ned_m_s.x,

@@ -182,7 +182,10 @@ mod tests {
             (searching[0] - ahead[0]).abs() < 1e-6 && searching[2] < 0.0,
             "climbs from 2.0 to 2.5 m: {searching:?}"
         );
-        assert!(pid.act(&LvsOutput::lost_for(4), &vehicle(0.0, None))[2] > 0.0, "out of range: descends");
+        assert!(
+            pid.act(&LvsOutput::lost_for(4), &vehicle(0.0, None))[2] > 0.0,
+            "out of range: descends"
+        );
     }
 
     #[test]
