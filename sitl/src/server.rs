@@ -380,6 +380,23 @@ fn unix_us() -> u64 {
 }
 
 /// Mirrors the PX4 parameters that the controller reads into the world's controller.
+/// One log line of a link's signing counts (`what`: "signing totals" at exit, "signing counts"
+/// when rejections grew), if it signs.
+fn log_signing_counts(link: &Link, what: &str) {
+    if let Some(signer) = link.signer() {
+        let c = signer.counts;
+        tracing::info!(
+            link = link.name,
+            accepted = c.accepted,
+            unsigned_accepted = c.unsigned_accepted,
+            unsigned_rejected = c.unsigned_rejected,
+            bad_signature = c.bad_signature,
+            replayed = c.replayed,
+            "{what}"
+        );
+    }
+}
+
 fn apply_params(params: &Params, control: &mut ControlParams) {
     control.xy_vel_max_m_s = params.get(Param::MpcXyVelMax);
     control.z_vel_max_up_m_s = params.get(Param::MpcZVelMaxUp);
@@ -522,18 +539,7 @@ impl Server {
                 dropped_out = stats.dropped_out,
                 "link totals"
             );
-            if let Some(signer) = link.signer() {
-                let c = signer.counts;
-                tracing::info!(
-                    link = link.name,
-                    accepted = c.accepted,
-                    unsigned_accepted = c.unsigned_accepted,
-                    unsigned_rejected = c.unsigned_rejected,
-                    bad_signature = c.bad_signature,
-                    replayed = c.replayed,
-                    "signing totals"
-                );
-            }
+            log_signing_counts(link, "signing totals");
         }
         Ok(())
     }
@@ -591,18 +597,7 @@ impl Server {
         }
         self.logged_rejections = (rejected, self.boot_s);
         for link in &self.links {
-            if let Some(signer) = link.signer() {
-                let c = signer.counts;
-                tracing::info!(
-                    link = link.name,
-                    accepted = c.accepted,
-                    unsigned_accepted = c.unsigned_accepted,
-                    unsigned_rejected = c.unsigned_rejected,
-                    bad_signature = c.bad_signature,
-                    replayed = c.replayed,
-                    "signing counts"
-                );
-            }
+            log_signing_counts(link, "signing counts");
         }
     }
 
