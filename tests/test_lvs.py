@@ -30,7 +30,10 @@ def test_companion_detects_the_marker_in_frames_sitl_renders(start_sitl, tmp_pat
         assert 0 <= x0 < x1 <= 640 and 0 <= y0 < y1 <= 480
         # The UGV is ahead (north = image up) of the hovering UAV.
         assert line["center_px"][1] < 240, line
-        assert max(line["state"]) > 0 and len(line["state"]) == 9
+        assert len(line["state"]) == 9
+        # An acquisition shows in the state from the next image on; a tracked detection at once.
+        assert line["acquired"] or max(line["state"]) > 0, line
+    assert found[0]["acquired"] and not found[-1]["acquired"]
 
 
 def test_companion_detect_reports_unreadable_images_and_a_bad_marker(tmp_path):

@@ -4,6 +4,9 @@
 //! policy contract's camera resolution. Timed per frame: the LVSF datagrams reassembled into the
 //! frame, the LVS, the observation, the policy (tract), the scaling and PX4 limits, and the
 //! SET_POSITION_TARGET_LOCAL_NED encoded as a MAVLink 2 frame — everything but the two sockets.
+//! After each period, as the companion does once the setpoint is sent, the LVS's acquisition of
+//! a frame that found nothing (`ControlStep::acquire`): timed apart, it must end within the
+//! frame period (100 ms at 10 Hz), not within the latency goal.
 //!
 //! Each sequence runs `COMPANION_BENCH_ROUNDS` times (default 5, the LVS reset between runs);
 //! a frame's time is the median of its rounds, so that a busy machine disturbs the figures less.
@@ -149,6 +152,7 @@ fn main() {
     let mut after_lvs_us: Vec<Vec<f64>> =
         (0..N_FRAMES).map(|_| Vec::with_capacity(rounds)).collect();
     let mut policy_us: Vec<Vec<f64>> = (0..N_FRAMES).map(|_| Vec::with_capacity(rounds)).collect();
+    let mut acquisition_us: Vec<Vec<f64>> = (0..N_FRAMES).map(|_| Vec::new()).collect();
     let mut detected = 0usize;
     for round in 0..rounds {
         control.reset();
@@ -178,6 +182,11 @@ fn main() {
             let t3 = Instant::now();
             std::hint::black_box(control.policy().act(control.observation()).ok());
             policy_us[i].push(t3.elapsed().as_secs_f64() * 1e6);
+            if step.lvs.detection.is_none() {
+                let t4 = Instant::now();
+                std::hint::black_box(control.acquire(&image));
+                acquisition_us[i].push(t4.elapsed().as_secs_f64() * 1e6);
+            }
             if round == 0 {
                 detected += usize::from(step.lvs.detection.is_some());
             }
@@ -186,6 +195,7 @@ fn main() {
     let per_frame = |samples: &mut Vec<Vec<f64>>| {
         let mut v: Vec<f64> = samples
             .iter_mut()
+            .filter(|s| !s.is_empty())
             .map(|s| {
                 s.sort_by(f64::total_cmp);
                 s[s.len() / 2]
@@ -197,6 +207,7 @@ fn main() {
     let total = per_frame(&mut total_us);
     let tail = per_frame(&mut after_lvs_us);
     let policy = per_frame(&mut policy_us);
+    let acquisition = per_frame(&mut acquisition_us);
     println!(
         "frame in -> setpoint out: median {:.0} µs, p90 {:.0} µs, p99 {:.0} µs, max {:.0} µs (goal p99 <= 2000 µs)",
         quantile(&total, 0.5),
@@ -211,6 +222,13 @@ fn main() {
         quantile(&tail, 0.5),
         quantile(&tail, 0.99)
     );
+    if let (Some(first), Some(last)) = (acquisition.first(), acquisition.last()) {
+        println!(
+            "acquisitions after the setpoint (frames that found nothing): {} frames, median {:.0} µs, min {first:.0} µs, max {last:.0} µs (must end within the 100 ms frame period)",
+            acquisition.len(),
+            quantile(&acquisition, 0.5),
+        );
+    }
     println!(
         "marker found in {detected} of {N_FRAMES} frames ({} hidden)",
         HIDDEN.iter().map(|r| r.len()).sum::<usize>()

@@ -1,11 +1,12 @@
 //! One control period from a camera frame to a velocity setpoint: the LVS, the observation of
 //! the policy's layout, the policy, and the action's scaling into a NED velocity — what training
-//! does in process, so the policy sees in flight what it saw in training.
+//! does in process, so the policy sees in flight what it saw in training. Then, once the
+//! setpoint is sent, the LVS's acquisition if the frame found nothing ([`ControlStep::acquire`]).
 
 use image::GrayImage;
 use lvs::layout::Observer;
 use lvs::track::{Pinhole, VehicleState};
-use lvs::{LandingVisionSystem, LvsOutput};
+use lvs::{Detection, LandingVisionSystem, LvsOutput};
 
 use crate::policy::{Contract, Policy, PolicyError};
 
@@ -77,5 +78,12 @@ impl ControlStep {
             action,
             velocity_ned_m_s,
         }
+    }
+
+    /// The full-frame search of the last step's `frame` if it found nothing (else nothing), for
+    /// the next step to track: run it after the step's setpoint is sent, before the next frame
+    /// (see [`LandingVisionSystem::acquire`]).
+    pub fn acquire(&mut self, frame: &GrayImage) -> Option<Detection> {
+        self.lvs.acquire(frame)
     }
 }

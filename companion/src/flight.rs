@@ -194,7 +194,11 @@ pub struct Summary {
     pub frames_processed: u64,
     pub detections: u64,
     pub detection_rate: f64,
+    /// Frame in -> setpoint out, µs.
     pub latency: Latency,
+    /// The full-frame acquisitions after the frames that found nothing (run after their
+    /// setpoints, so not part of `latency`; each must end before the next frame), µs.
+    pub acquisition: Latency,
     pub final_mode: Option<String>,
     pub armed: Option<bool>,
     pub landed_state: Option<String>,
@@ -239,7 +243,7 @@ impl FrameLog {
         let obs: Vec<String> = (0..n_obs).map(|i| format!("obs_{i}")).collect();
         writeln!(
             out,
-            "t_s,frame_seq,frame_t_s,phase,detected,tracked,center_x_px,center_y_px,{},action_0,action_1,action_2,velocity_n_m_s,velocity_e_m_s,velocity_d_m_s,sent,latency_us",
+            "t_s,frame_seq,frame_t_s,phase,detected,center_x_px,center_y_px,{},action_0,action_1,action_2,velocity_n_m_s,velocity_e_m_s,velocity_d_m_s,sent,latency_us,acquisition_us",
             obs.join(",")
         )?;
         Ok(Self { out })
@@ -251,13 +255,14 @@ struct Row<'a> {
     frame: &'a CameraFrame,
     phase: Phase,
     detected: bool,
-    tracked: bool,
     center_px: Option<[f32; 2]>,
     observation: &'a [f32],
     action: Option<[f32; 3]>,
     velocity: Option<[f32; 3]>,
     sent: bool,
     latency_us: u64,
+    /// The acquisition after the setpoint, when the frame found nothing, µs.
+    acquisition_us: Option<u64>,
 }
 
 fn write_row(log: &mut Option<FrameLog>, r: &Row) -> anyhow::Result<()> {
@@ -272,7 +277,6 @@ fn write_row(log: &mut Option<FrameLog>, r: &Row) -> anyhow::Result<()> {
         r.frame.timestamp_us as f64 / 1e6,
         r.phase,
         u8::from(r.detected),
-        u8::from(r.tracked),
         r.center_px
             .map_or(String::new(), |c| format!("{:.1}", c[0])),
         r.center_px
@@ -285,7 +289,8 @@ fn write_row(log: &mut Option<FrameLog>, r: &Row) -> anyhow::Result<()> {
         opt(r.velocity.map(|v| v[1])),
         opt(r.velocity.map(|v| v[2])),
         u8::from(r.sent),
-        r.latency_us
+        r.latency_us,
+        r.acquisition_us.map_or(String::new(), |us| us.to_string())
     )?;
     Ok(())
 }
@@ -355,6 +360,8 @@ struct Flight {
     processed: u64,
     detections: u64,
     latencies_us: Vec<u64>,
+    /// How long each acquisition took, µs.
+    acquisitions_us: Vec<u64>,
     setpoint_bytes: MAVLinkV2MessageRaw,
 }
 
@@ -363,8 +370,6 @@ struct Period {
     detected: bool,
     /// The marker's centre in the frame, pixels, when found.
     center_px: Option<[f32; 2]>,
-    /// Found by tracking the previous detection (not a full-frame acquisition).
-    tracked: bool,
     action: PolicyOutput,
     frame: CameraFrame,
     t_s: f64,
@@ -427,15 +432,21 @@ impl Flight {
         Ok(Some(Period {
             detected,
             center_px: step.lvs.detection.map(|d| d.center_px),
-            tracked: step.lvs.tracked,
             action,
             frame,
             t_s,
         }))
     }
 
-    /// Logs a period's row; `velocity` is what was (or, in a dry run, would be) sent.
-    fn record(&mut self, p: &Period, velocity: Option<[f32; 3]>, sent: bool) -> anyhow::Result<()> {
+    /// Ends a period once its setpoint is sent (`velocity`: what was, or in a dry run would
+    /// be, sent): its latency, the LVS's acquisition if the frame found nothing (off the
+    /// latency, before the next frame), and its row.
+    fn end_period(
+        &mut self,
+        p: &Period,
+        velocity: Option<[f32; 3]>,
+        sent: bool,
+    ) -> anyhow::Result<()> {
         // The encode of the setpoint belongs to the latency (the dry run encodes what it would send).
         if let Some(v) = velocity {
             if !sent {
@@ -450,18 +461,24 @@ impl Flight {
         }
         let latency_us = p.frame.received_at.elapsed().as_micros() as u64;
         self.latencies_us.push(latency_us);
+        let acquisition_us = (!p.detected).then(|| {
+            let start = Instant::now();
+            self.control.acquire(&p.frame.image);
+            start.elapsed().as_micros() as u64
+        });
+        self.acquisitions_us.extend(acquisition_us);
         let row = Row {
             t_s: p.t_s,
             frame: &p.frame,
             phase: self.phase,
             detected: p.detected,
-            tracked: p.tracked,
             center_px: p.center_px,
             observation: self.control.observation(),
             action: p.action.ok().map(|(_, a)| a),
             velocity,
             sent,
             latency_us,
+            acquisition_us,
         };
         write_row(&mut self.log, &row)?;
         if self.phase == Phase::DryRun {
@@ -546,6 +563,7 @@ impl Flight {
                 0.0
             },
             latency: Latency::of(&self.latencies_us),
+            acquisition: Latency::of(&self.acquisitions_us),
             final_mode: mode_name(&t),
             armed: t.heartbeat.map(|h| h.armed),
             landed_state: landed_name(&t),
@@ -568,7 +586,7 @@ impl Flight {
             }
             if let Some(p) = self.next_period()? {
                 let velocity = p.action.ok().map(|(v, _)| limits.clamp(v));
-                self.record(&p, velocity, false)?;
+                self.end_period(&p, velocity, false)?;
             }
         }
         Ok(self.summary("dry_run", "nothing was sent".into(), started_s))
@@ -626,7 +644,7 @@ impl Flight {
                 return Ok(self.summary("marker_not_found", detail, search_started_s));
             }
             if let Some(p) = self.next_period()? {
-                self.record(&p, None, false)?;
+                self.end_period(&p, None, false)?;
                 if p.detected {
                     break p;
                 }
@@ -691,7 +709,7 @@ impl Flight {
             };
             if let Some(p) = period {
                 offboard.set_velocity_ned(velocity)?;
-                self.record(&p, Some(velocity), true)?;
+                self.end_period(&p, Some(velocity), true)?;
             } else if matches!(decision, Decision::Reacquire(_) | Decision::FinalDescent(_)) {
                 offboard.set_velocity_ned(velocity)?;
             }
@@ -851,6 +869,7 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<Summary> {
         processed: 0,
         detections: 0,
         latencies_us: Vec::new(),
+        acquisitions_us: Vec::new(),
         setpoint_bytes: MAVLinkV2MessageRaw::new(),
     };
     flight.enter(Phase::Preflight);

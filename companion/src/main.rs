@@ -31,8 +31,9 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Run the Landing Vision System on image files, in order (as a sequence: ghosting and
-    /// lost-target reuse carry from one image to the next), one JSON line per image.
+    /// Run the Landing Vision System on image files, in order (as a sequence, as in flight:
+    /// tracking, ghosting and lost-target reuse carry from one image to the next; an image
+    /// that tracking finds nothing in is searched whole, "acquired"), one JSON line per image.
     Detect {
         /// The marker image (PNG or JPEG).
         #[arg(long, default_value = "models/marker.png")]
@@ -142,11 +143,16 @@ fn detect(marker: PathBuf, marker_side_m: f64, images: Vec<PathBuf>) -> anyhow::
     for path in images {
         let line = match image::open(&path) {
             Ok(img) => {
-                let out = lvs.process(&img.to_luma8());
-                let d = out.detection.as_ref();
+                // As in flight: the track from the previous image, else an acquisition, which
+                // the policy's state shows only from the next image.
+                let frame = img.to_luma8();
+                let out = lvs.process(&frame);
+                let acquired = lvs.acquire(&frame);
+                let d = out.detection.as_ref().or(acquired.as_ref());
                 serde_json::json!({
                     "image": path.display().to_string(),
                     "detected": d.is_some(),
+                    "acquired": acquired.is_some(),
                     "bbox_px": d.map(|d| d.bbox_px),
                     "center_px": d.map(|d| d.center_px),
                     "matches": d.map_or(0, |d| d.matches),

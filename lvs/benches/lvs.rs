@@ -6,8 +6,9 @@
 //!
 //! For each resolution it prints:
 //! - ORB alone on every frame (the detector's frame settings);
-//! - `LandingVisionSystem::process` over the sequence: per-frame µs (median, p90, p99, max),
-//!   and the frames that needed a full-frame acquisition (median and max µs);
+//! - `LandingVisionSystem::process` over the sequence, the frame's output: per-frame µs
+//!   (median, p90, p99, max); and the full-frame acquisitions (`acquire`) after the frames
+//!   whose output found nothing, which the companion runs after the setpoint (median and max µs);
 //! - the detection rate along the sequence (centre within 3 px of the truth), per 30 frames.
 //!
 //! Each sequence is run `LVS_BENCH_ROUNDS` times (default 5, `reset()` between runs); a frame's
@@ -106,12 +107,14 @@ fn sequence(camera: &Camera) -> Vec<(GrayImage, Option<Pose>)> {
 /// One frame's measurement.
 #[derive(Clone, Copy)]
 struct Sample {
+    /// `process`: the frame's output, µs.
     us: f64,
-    /// Whether this frame ran a full-frame acquisition (no tracking, or tracking failed).
-    acquired: bool,
-    /// Found within 3 px of the true centre.
+    /// The acquisition after it, when the output found nothing: µs, and whether it found the
+    /// marker (for the next frame to track).
+    acquisition: Option<(f64, bool)>,
+    /// The output found the marker within 3 px of the true centre.
     correct: bool,
-    /// Found, but off by more than 3 px.
+    /// The output found the marker, but off by more than 3 px.
     wrong: bool,
 }
 
@@ -150,40 +153,49 @@ fn run(camera: Camera, template: &MarkerTemplate, rounds: usize) {
             let t = Instant::now();
             let out = lvs.process(frame);
             let us = t.elapsed().as_secs_f64() * 1e6;
+            let t = Instant::now();
+            let found = lvs.acquire(frame).is_some();
+            let acquisition =
+                (out.detection.is_none()).then(|| (t.elapsed().as_secs_f64() * 1e6, found));
             let error = pose.as_ref().map_or(f64::INFINITY, |p| {
                 testframes::center_error_px(out.detection.as_ref(), p)
             });
             samples.push(Sample {
                 us,
-                acquired: acquired(&out),
+                acquisition,
                 correct: error <= 3.0,
                 wrong: out.detection.is_some() && error > 3.0,
             });
         }
         per_round.push(samples);
     }
-    // The rounds see the same frames and give the same results (deterministic); time is the
-    // median over the rounds.
+    // The rounds see the same frames and give the same results (deterministic); times are the
+    // medians over the rounds.
+    let median_of = |i: usize, f: fn(&Sample) -> f64| {
+        let mut us: Vec<f64> = per_round.iter().map(|r| f(&r[i])).collect();
+        us.sort_by(f64::total_cmp);
+        quantile(&us, 0.5)
+    };
     let samples: Vec<Sample> = (0..frames.len())
-        .map(|i| {
-            let mut us: Vec<f64> = per_round.iter().map(|r| r[i].us).collect();
-            us.sort_by(f64::total_cmp);
-            Sample {
-                us: quantile(&us, 0.5),
-                ..per_round[0][i]
-            }
+        .map(|i| Sample {
+            us: median_of(i, |s| s.us),
+            acquisition: per_round[0][i]
+                .acquisition
+                .map(|(_, found)| (median_of(i, |s| s.acquisition.map_or(0.0, |a| a.0)), found)),
+            ..per_round[0][i]
         })
         .collect();
+    let outcome = |s: &Sample| (s.acquisition.map(|a| a.1), s.correct, s.wrong);
     let deterministic = per_round.iter().all(|r| {
         r.iter()
             .zip(&samples)
-            .all(|(a, b)| (a.acquired, a.correct, a.wrong) == (b.acquired, b.correct, b.wrong))
+            .all(|(a, b)| outcome(a) == outcome(b))
     });
 
     let mut all: Vec<f64> = samples.iter().map(|s| s.us).collect();
     all.sort_by(f64::total_cmp);
     println!(
-        "LVS per frame: median {:.0} µs, p90 {:.0} µs, p99 {:.0} µs, max {:.0} µs{}",
+        "LVS output per frame (process): median {:.0} µs, p90 {:.0} µs, p99 {:.0} µs, max {:.0} µs{}",
         quantile(&all, 0.5),
         quantile(&all, 0.9),
         quantile(&all, 0.99),
@@ -194,25 +206,17 @@ fn run(camera: Camera, template: &MarkerTemplate, rounds: usize) {
             " (results differ between rounds!)"
         }
     );
-    for (name, pick) in [
-        (
-            "tracked frames",
-            (|s: &Sample| !s.acquired) as fn(&Sample) -> bool,
-        ),
-        ("acquisition frames, found", |s: &Sample| {
-            s.acquired && (s.correct || s.wrong)
-        }),
-        ("acquisition frames, not found", |s: &Sample| {
-            s.acquired && !(s.correct || s.wrong)
-        }),
-    ] {
-        let mut us: Vec<f64> = samples.iter().filter(|s| pick(s)).map(|s| s.us).collect();
+    for (name, found) in [("found", true), ("not found", false)] {
+        let mut us: Vec<f64> = samples
+            .iter()
+            .filter_map(|s| s.acquisition.filter(|a| a.1 == found).map(|a| a.0))
+            .collect();
         us.sort_by(f64::total_cmp);
         if us.is_empty() {
-            println!("  {name}: none");
+            println!("  acquisitions after the output, {name}: none");
         } else {
             println!(
-                "  {name}: {} frames, median {:.0} µs, p90 {:.0} µs, max {:.0} µs",
+                "  acquisitions after the output, {name}: {} frames, median {:.0} µs, p90 {:.0} µs, max {:.0} µs",
                 us.len(),
                 quantile(&us, 0.5),
                 quantile(&us, 0.9),
@@ -232,7 +236,10 @@ fn run(camera: Camera, template: &MarkerTemplate, rounds: usize) {
             .collect();
         let correct = range.clone().filter(|&i| samples[i].correct).count();
         let wrong = range.clone().filter(|&i| samples[i].wrong).count();
-        let acquisitions = range.clone().filter(|&i| samples[i].acquired).count();
+        let acquisitions = range
+            .clone()
+            .filter(|&i| samples[i].acquisition.is_some())
+            .count();
         let mut us: Vec<f64> = range.clone().map(|i| samples[i].us).collect();
         us.sort_by(f64::total_cmp);
         println!(
@@ -258,11 +265,6 @@ fn run(camera: Camera, template: &MarkerTemplate, rounds: usize) {
         100.0 * total.1 as f64 / total.0.max(1) as f64,
         total.2
     );
-}
-
-/// Whether this output came from a full-frame acquisition.
-fn acquired(out: &lvs::LvsOutput) -> bool {
-    !out.tracked
 }
 
 /// Mean side of the marker's quadrilateral in the frame, pixels.

@@ -3,11 +3,13 @@
 //! runs in flight and training runs in simulation.
 //!
 //! Detection tracks: after a frame with a detection, the next frame is searched only around it
-//! ([`MarkerDetector::track`], a fraction of the cost); when that fails, or there is no previous
-//! detection, or the frame size changed, the whole frame is searched
-//! ([`MarkerDetector::detect`], an acquisition) in the same frame. So a frame in which the
-//! marker is lost costs a failed track plus a failed acquisition, and every frame until it is
-//! found again costs an acquisition.
+//! ([`MarkerDetector::track`], a fraction of the cost). When that fails, or there is no previous
+//! detection, or the frame size changed, the frame's output says the marker was not found and
+//! the whole frame is searched afterwards ([`LandingVisionSystem::acquire`], an acquisition):
+//! what it finds is where the next frame is tracked. The acquisition, 3 to 10 times a tracking
+//! step, thus never delays a frame's output: the companion runs it after the frame's setpoint
+//! is sent, in the time before the next frame, and training runs it in the same place, so the
+//! policy learns the one frame it costs to (re)acquire the marker.
 
 use image::GrayImage;
 
@@ -25,9 +27,6 @@ pub struct LvsOutput {
     pub detection: Option<Detection>,
     /// Frames since the marker was last found (0: found in this frame).
     pub frames_since_detection: u32,
-    /// Whether the detection came from tracking the previous frame's; false when a full-frame
-    /// acquisition ran in this frame (whether or not it found the marker).
-    pub tracked: bool,
 }
 
 impl LvsOutput {
@@ -45,7 +44,6 @@ impl LvsOutput {
                 confidence: 0.8,
             }),
             frames_since_detection: 0,
-            tracked: true,
         }
     }
 
@@ -54,7 +52,6 @@ impl LvsOutput {
         Self {
             detection: None,
             frames_since_detection: frames,
-            tracked: false,
             ..Self::found_at([0.0; 2])
         }
     }
@@ -67,8 +64,12 @@ pub struct LandingVisionSystem {
     params: StateParams,
     ghost: Ghosting,
     attention: Box<[f32; ATTENTION_SIDE_PX * ATTENTION_SIDE_PX]>,
-    /// The previous frame's detection and that frame's size, if it had one.
+    /// Where the next frame is tracked: the previous frame's detection, or what the acquisition
+    /// after it found, with that frame's size.
     previous: Option<(Detection, (u32, u32))>,
+    /// Whether the last processed frame found nothing, so that [`LandingVisionSystem::acquire`]
+    /// searches it.
+    acquisition_due: bool,
 }
 
 impl LandingVisionSystem {
@@ -79,23 +80,25 @@ impl LandingVisionSystem {
             params,
             attention: Box::new([0.0; ATTENTION_SIDE_PX * ATTENTION_SIDE_PX]),
             previous: None,
+            acquisition_due: false,
         }
     }
 
-    /// Runs the LVS on one frame: tracks the previous frame's detection if there is one (same
-    /// frame size), else or if that fails acquires in the whole frame. Deterministic given the
-    /// frames since the last [`LandingVisionSystem::reset`]; never panics.
+    /// Runs the LVS on one frame: tracks the previous frame's detection (or what the
+    /// acquisition after it found) if there is one and the frame size is the same. When that
+    /// finds nothing, the output has no detection and [`LandingVisionSystem::acquire`] is due
+    /// on this frame. Deterministic given the frames (and acquisitions) since the last
+    /// [`LandingVisionSystem::reset`]; never panics.
     pub fn process(&mut self, frame: &GrayImage) -> LvsOutput {
         let size = frame.dimensions();
-        let tracked = match self.previous {
+        let detection = match self.previous.take() {
             Some((previous, previous_size)) if previous_size == size => {
                 self.detector.track(frame, &previous)
             }
             _ => None,
         };
-        let is_tracked = tracked.is_some();
-        let detection = tracked.or_else(|| self.detector.detect(frame));
         self.previous = detection.map(|d| (d, size));
+        self.acquisition_due = detection.is_none();
         let grid = detection.as_ref().map(|d| {
             let (w, h) = size;
             attention_image(
@@ -113,15 +116,28 @@ impl LandingVisionSystem {
             state,
             detection,
             frames_since_detection: self.ghost.frames_since_seen(),
-            tracked: is_tracked,
         }
     }
 
+    /// Searches the whole of `frame`, the frame last given to [`LandingVisionSystem::process`],
+    /// if that found nothing (else does nothing): where it finds the marker is where the next
+    /// frame is tracked. Returns the detection it made, `None` when it was not due or found
+    /// nothing. Call it once the frame's output has been used and before the next frame.
+    pub fn acquire(&mut self, frame: &GrayImage) -> Option<Detection> {
+        if !std::mem::take(&mut self.acquisition_due) {
+            return None;
+        }
+        let found = self.detector.detect(frame);
+        self.previous = found.map(|d| (d, frame.dimensions()));
+        found
+    }
+
     /// Forgets the flight so far (a new episode): the ghosting history and the previous
-    /// detection, so the next frame is an acquisition.
+    /// detection, so the next frame finds nothing and is then acquired.
     pub fn reset(&mut self) {
         self.ghost.reset();
         self.previous = None;
+        self.acquisition_due = false;
     }
 }
 
@@ -165,41 +181,65 @@ mod tests {
             .collect()
     }
 
+    /// One frame as the companion and training run it: the output, then the acquisition.
+    fn step(lvs: &mut LandingVisionSystem, frame: &GrayImage) -> (LvsOutput, Option<Detection>) {
+        let out = lvs.process(frame);
+        let acquired = lvs.acquire(frame);
+        (out, acquired)
+    }
+
     #[test]
-    fn tracks_a_landing_within_3_px_and_reacquires_after_the_marker_was_hidden() {
+    fn tracks_a_landing_within_3_px_and_reacquires_one_frame_after_the_marker_was_hidden() {
         let camera = Camera::wide(320, 240);
         let mut rng = ChaCha8Rng::seed_from_u64(31);
         let frames = landing(&mut rng, &camera, 36, 45.0, 170.0, 14..17);
         let mut lvs = lvs();
-        let mut tracked = 0;
         for (i, (frame, pose)) in frames.iter().enumerate() {
-            let out = lvs.process(frame);
-            match pose {
-                Some(p) if p.fully_visible(&camera) => {
+            let (out, acquired) = step(&mut lvs, frame);
+            match (i, pose) {
+                // No track to follow: the output finds nothing, the acquisition after it does.
+                (0 | 17, Some(p)) => {
+                    assert_eq!(out.detection, None, "frame {i}");
+                    let e = testframes::center_error_px(acquired.as_ref(), p);
+                    assert!(e <= 3.0, "frame {i}: acquired {e:.1} px off: {acquired:?}");
+                }
+                (_, Some(p)) if p.fully_visible(&camera) => {
                     let e = testframes::center_error_px(out.detection.as_ref(), p);
                     assert!(e <= 3.0, "frame {i}: centre off by {e:.1} px: {out:?}");
+                    assert_eq!(acquired, None, "frame {i}: tracked, no acquisition");
                 }
-                Some(_) => {}
-                None => {
-                    assert_eq!(out.detection, None, "frame {i}: the marker is hidden");
-                    assert!(!out.tracked);
+                (_, Some(_)) => {}
+                (_, None) => {
+                    assert_eq!((out.detection, acquired), (None, None), "frame {i}: hidden");
                     assert_eq!(out.frames_since_detection, i as u32 - 13);
                 }
             }
-            // An acquisition at the start and right after the hidden frames, tracking between.
-            match i {
-                0 | 14..=17 => assert!(!out.tracked, "frame {i}"),
-                _ => tracked += usize::from(out.tracked),
-            }
-            if i == 17 {
-                assert!(
-                    out.detection.is_some(),
-                    "reacquired after the hidden frames"
-                );
-                assert_eq!(out.frames_since_detection, 0);
-            }
         }
-        assert!(tracked >= 30, "{tracked} of 31 frames tracked");
+    }
+
+    #[test]
+    fn acquire_runs_only_when_the_frame_found_nothing_and_once() {
+        let camera = Camera::wide(320, 240);
+        let mut rng = ChaCha8Rng::seed_from_u64(34);
+        let frames = landing(&mut rng, &camera, 2, 80.0, 84.0, 0..0);
+        let mut lvs = lvs();
+        assert_eq!(lvs.acquire(&frames[0].0), None, "nothing processed yet");
+        assert_eq!(lvs.process(&frames[0].0).detection, None);
+        assert!(lvs.acquire(&frames[0].0).is_some());
+        assert_eq!(lvs.acquire(&frames[0].0), None, "already acquired");
+        assert!(lvs.process(&frames[1].0).detection.is_some());
+        assert_eq!(lvs.acquire(&frames[1].0), None, "tracked: nothing due");
+    }
+
+    #[test]
+    fn a_skipped_acquisition_leaves_nothing_to_track() {
+        let camera = Camera::wide(320, 240);
+        let mut rng = ChaCha8Rng::seed_from_u64(35);
+        let frames = landing(&mut rng, &camera, 2, 80.0, 84.0, 0..0);
+        let mut lvs = lvs();
+        assert_eq!(lvs.process(&frames[0].0).detection, None);
+        assert_eq!(lvs.process(&frames[1].0).detection, None);
+        assert!(lvs.acquire(&frames[1].0).is_some());
     }
 
     #[test]
@@ -208,19 +248,23 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(32);
         let frames = landing(&mut rng, &camera, 3, 80.0, 84.0, 0..0);
         let mut a = lvs();
-        let first = a.process(&frames[0].0);
-        assert!(first.detection.is_some() && !first.tracked);
-        let second = a.process(&frames[1].0);
-        assert!(second.tracked, "{second:?}");
+        let (first, acquired) = step(&mut a, &frames[0].0);
+        assert!(first.detection.is_none() && acquired.is_some());
+        let (second, _) = step(&mut a, &frames[1].0);
+        assert!(second.detection.is_some(), "{second:?}");
         a.reset();
-        let after_reset = a.process(&frames[1].0);
-        assert!(!after_reset.tracked, "reset forgets the previous detection");
-        assert_eq!(after_reset, lvs().process(&frames[1].0), "as a fresh LVS");
+        let after_reset = step(&mut a, &frames[1].0);
+        assert_eq!(after_reset.0.detection, None, "reset forgets the detection");
+        assert_eq!(
+            after_reset,
+            step(&mut lvs(), &frames[1].0),
+            "as a fresh LVS"
+        );
         // The same frames give the same outputs.
         let mut b = lvs();
         a.reset();
         for (frame, _) in &frames {
-            assert_eq!(a.process(frame), b.process(frame));
+            assert_eq!(step(&mut a, frame), step(&mut b, frame));
         }
     }
 
@@ -232,13 +276,13 @@ mod tests {
         let at_320 = landing(&mut rng, &small, 2, 70.0, 70.0, 0..0);
         let at_640 = landing(&mut rng, &big, 2, 140.0, 140.0, 0..0);
         let mut lvs = lvs();
-        assert!(lvs.process(&at_320[0].0).detection.is_some());
-        // A new frame size: acquisition, not tracking in the old coordinates.
-        let out = lvs.process(&at_640[0].0);
-        assert!(!out.tracked);
-        let e = testframes::center_error_px(out.detection.as_ref(), at_640[0].1.as_ref().unwrap());
-        assert!(e <= 3.0, "{out:?}");
-        assert!(lvs.process(&at_640[1].0).tracked);
+        assert!(step(&mut lvs, &at_320[0].0).1.is_some());
+        // A new frame size: not tracked in the old coordinates, acquired anew.
+        let (out, acquired) = step(&mut lvs, &at_640[0].0);
+        assert_eq!(out.detection, None);
+        let e = testframes::center_error_px(acquired.as_ref(), at_640[0].1.as_ref().unwrap());
+        assert!(e <= 3.0, "{acquired:?}");
+        assert!(step(&mut lvs, &at_640[1].0).0.detection.is_some());
         for empty in [
             GrayImage::new(0, 0),
             GrayImage::new(1, 1),
@@ -246,12 +290,11 @@ mod tests {
             GrayImage::new(3, 1000),
             GrayImage::new(320, 240),
         ] {
-            let out = lvs.process(&empty);
-            assert_eq!(out.detection, None);
-            assert!(!out.tracked);
+            let (out, acquired) = step(&mut lvs, &empty);
+            assert_eq!((out.detection, acquired), (None, None));
         }
-        let out = lvs.process(&at_320[1].0);
-        let e = testframes::center_error_px(out.detection.as_ref(), at_320[1].1.as_ref().unwrap());
-        assert!(e <= 3.0 && !out.tracked, "{out:?}");
+        let (_, acquired) = step(&mut lvs, &at_320[1].0);
+        let e = testframes::center_error_px(acquired.as_ref(), at_320[1].1.as_ref().unwrap());
+        assert!(e <= 3.0, "{acquired:?}");
     }
 }

@@ -100,14 +100,16 @@ fn main() {
         for frame in &episode.frames {
             let start = Instant::now();
             let output = lvs.process(black_box(frame));
+            let tracked = start.elapsed().as_secs_f64();
+            lvs.acquire(frame);
             let s = start.elapsed().as_secs_f64();
             found_n += usize::from(output.detection.is_some());
-            if output.tracked {
+            if output.detection.is_some() {
                 tracked_s += s;
                 tracked_n += 1;
             } else {
                 acquire_s += s;
-                acquire_us.push(s * 1e6);
+                acquire_us.push((s - tracked) * 1e6);
             }
         }
     }

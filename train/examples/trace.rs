@@ -53,7 +53,7 @@ fn run(args: Args) -> Result<(), String> {
     let start_s = env.world().t_s();
     println!(
         "t_s,height_m,range_m,offset_north_m,offset_east_m,uav_vn_m_s,uav_ve_m_s,ugv_speed_m_s,\
-         ugv_heading_rad,detected,frames_since_detection,tracked,action_n,action_e,action_d"
+         ugv_heading_rad,detected,frames_since_detection,action_n,action_e,action_d"
     );
     let end = loop {
         if let Some(end) = env.world().episode_end() {
@@ -65,7 +65,7 @@ fn run(args: Args) -> Result<(), String> {
         let offset = uav.position_ned_m - world.marker_position_ned_m();
         let lvs = env.lvs_output();
         println!(
-            "{:.2},{:.3},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{},{:.3},{:.3},{:.3}",
+            "{:.2},{:.3},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{},{},{:.3},{:.3},{:.3}",
             world.t_s() - start_s,
             -uav.position_ned_m.z,
             world
@@ -79,7 +79,6 @@ fn run(args: Args) -> Result<(), String> {
             world.ugv().heading_rad,
             u8::from(lvs.detection.is_some()),
             lvs.frames_since_detection,
-            u8::from(lvs.tracked),
             action[0],
             action[1],
             action[2],

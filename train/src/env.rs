@@ -351,7 +351,6 @@ impl LandingEnv {
                 state: [0.0; STATE_LEN],
                 detection: None,
                 frames_since_detection: 0,
-                tracked: false,
             },
             obs: Vec::with_capacity(params.layout.n_values()),
             end: None,
@@ -406,10 +405,12 @@ impl LandingEnv {
         self.end = self.world.episode_end();
     }
 
-    /// Renders the frame, runs the LVS and builds the observation.
+    /// Renders the frame, runs the LVS and builds the observation; then the LVS's acquisition
+    /// if the frame found nothing, where the companion runs it (after the frame's setpoint).
     fn observe(&mut self) {
         self.camera.render(&self.world, &mut self.frame);
         self.lvs_output = self.lvs.process(&self.frame);
+        self.lvs.acquire(&self.frame);
         let vehicle = self.vehicle();
         self.observer
             .observe(&self.lvs_output, &vehicle, &mut self.obs);
@@ -525,7 +526,6 @@ mod tests {
             state,
             detection: None,
             frames_since_detection,
-            tracked: false,
         }
     }
 
