@@ -8,7 +8,13 @@
 //!
 //! [`Policy::load`] reads and checks the file, fixes the input to `[1, n]` and optimises the model
 //! once, as sonos/tract's `examples/onnx-mobilenet-v2` does; [`Policy::act`] only runs it.
+//!
+//! A policy file is input from outside: what tract would choke on is refused before it sees it
+//! (dangling outputs, tensors that are not numbers, whose data does not fill their shape, that
+//! live in other files, or that would not fit a companion computer), and what tract still panics
+//! on becomes an error ([`guarded`]): a bad file never takes the companion down.
 
+use std::cell::{Cell, RefCell};
 use std::collections::BTreeMap;
 use std::fmt::Display;
 use std::path::{Path, PathBuf};
@@ -225,6 +231,12 @@ pub enum PolicyError {
         expected: String,
         found: String,
     },
+    #[error("{}: tensor `{name}`: {reason}", .path.display())]
+    Tensor {
+        path: PathBuf,
+        name: String,
+        reason: String,
+    },
     #[error("{}: tract cannot load the model: {reason}", .path.display())]
     Load { path: PathBuf, reason: String },
     #[error("{}: observation has {found} values, the layout {layout} needs {expected}", .path.display())]
@@ -321,17 +333,23 @@ impl Policy {
         let contract = Contract::from_metadata(&metadata).map_err(|e| e.with_path(path))?;
         let n = contract.layout.n_values();
         check_graph(path, graph, n)?;
+        check_tensors(path, graph)?;
 
-        let load = |e: TractError| PolicyError::Load {
+        let load = |reason: String| PolicyError::Load {
             path: path.to_path_buf(),
-            reason: format!("{e:#}").replace('\n', " "),
+            reason: reason.replace('\n', " "),
         };
-        let typed = onnx
-            .model_for_proto_model(&proto)
-            .and_then(|m| m.with_input_fact(0, f32::fact([1, n]).into()))
-            .and_then(|m| m.into_optimized())
-            .map_err(load)?;
-        let found = typed.output_fact(0).map_err(load)?.clone();
+        let typed = guarded(|| {
+            onnx.model_for_proto_model(&proto)
+                .and_then(|m| m.with_input_fact(0, f32::fact([1, n]).into()))
+                .and_then(|m| m.into_optimized())
+        })
+        .map_err(load)?
+        .map_err(|e| load(format!("{e:#}")))?;
+        let found = typed
+            .output_fact(0)
+            .map_err(|e| load(format!("{e:#}")))?
+            .clone();
         let shape_ok = found.datum_type == f32::datum_type()
             && found.shape.as_concrete() == Some(&[1, ACTION_LEN][..]);
         if !shape_ok {
@@ -342,7 +360,9 @@ impl Policy {
                 found: format!("{found:?}"),
             });
         }
-        let plan = typed.into_runnable().map_err(load)?;
+        let plan = guarded(|| typed.into_runnable())
+            .map_err(load)?
+            .map_err(|e| load(format!("{e:#}")))?;
         Ok(Policy {
             path: path.to_path_buf(),
             contract,
@@ -387,7 +407,12 @@ impl Policy {
             reason: format!("{e:#}").replace('\n', " "),
         };
         let input = Tensor::from_shape(&[1, expected], obs).map_err(run)?;
-        let outputs = self.plan.run(tvec!(input.into_tvalue())).map_err(run)?;
+        let outputs = guarded(|| self.plan.run(tvec!(input.into_tvalue())))
+            .map_err(|reason| PolicyError::Run {
+                path: self.path.clone(),
+                reason,
+            })?
+            .map_err(run)?;
         let view = outputs[0].to_plain_array_view::<f32>().map_err(run)?;
         let values: Vec<f32> = view.iter().copied().collect();
         let action: [f32; 3] = values.as_slice().try_into().map_err(|_| PolicyError::Run {
@@ -403,6 +428,139 @@ impl Policy {
             })
         }
     }
+}
+
+/// Most values a policy's tensors may hold together: 16 M (64 MB as f32; the shipped actor has
+/// 5,571). A file that declares more would exhaust a companion computer's memory in tract.
+pub const MAX_POLICY_VALUES: u64 = 1 << 24;
+
+/// Bytes per value of the ONNX tensor data types tract loads (`TensorProto.DataType`), `None`
+/// for the others (strings, complex numbers, bfloat16, the 8- and 4-bit floats).
+fn value_bytes(data_type: i32) -> Option<u64> {
+    use pb::tensor_proto::DataType as T;
+    match T::try_from(data_type).ok()? {
+        T::Uint8 | T::Int8 | T::Bool => Some(1),
+        T::Uint16 | T::Int16 | T::Float16 => Some(2),
+        T::Float | T::Int32 | T::Uint32 => Some(4),
+        T::Int64 | T::Uint64 | T::Double => Some(8),
+        _ => None,
+    }
+}
+
+/// Checks every tensor of the graph (initializers and the constant tensors of node attributes)
+/// before tract reads them: a data type tract loads, data in the file (not external), exactly
+/// as many values as the shape says, and at most [`MAX_POLICY_VALUES`] in all. A policy has no
+/// subgraphs (If, Loop, Scan): their tensors would escape these checks.
+fn check_tensors(path: &Path, graph: &pb::GraphProto) -> Result<(), PolicyError> {
+    use pb::tensor_proto::DataType as T;
+    let error = |name: &str, reason: String| PolicyError::Tensor {
+        path: path.to_path_buf(),
+        name: name.to_string(),
+        reason,
+    };
+    let mut tensors: Vec<&pb::TensorProto> = graph.initializer.iter().collect();
+    for node in &graph.node {
+        for a in &node.attribute {
+            if a.g.is_some() || !a.graphs.is_empty() {
+                return Err(error(
+                    &node.name,
+                    format!(
+                        "{} node has a subgraph: not allowed in a policy",
+                        node.op_type
+                    ),
+                ));
+            }
+            tensors.extend(a.t.iter().chain(&a.tensors));
+        }
+    }
+    let mut total: u64 = 0;
+    for t in tensors {
+        let name = t.name.as_str();
+        let bytes = value_bytes(t.data_type).ok_or_else(|| {
+            error(
+                name,
+                format!("data type {} is not a number type tract loads", t.data_type),
+            )
+        })?;
+        if !t.external_data.is_empty() || t.data_location.unwrap_or(0) != 0 {
+            return Err(error(
+                name,
+                "its data is in another file: not allowed in a policy".into(),
+            ));
+        }
+        let values = t.dims.iter().try_fold(1u64, |n, &d| {
+            u64::try_from(d).ok().and_then(|d| n.checked_mul(d))
+        });
+        let values = match values {
+            Some(v) if total.saturating_add(v) <= MAX_POLICY_VALUES => v,
+            _ => {
+                return Err(error(
+                    name,
+                    format!(
+                        "shape {:?}: more than the {MAX_POLICY_VALUES} values a policy may hold",
+                        t.dims
+                    ),
+                ))
+            }
+        };
+        total += values;
+        let stored = if !t.raw_data.is_empty() {
+            t.raw_data.len() as u64 / bytes
+        } else {
+            let n = match T::try_from(t.data_type) {
+                Ok(T::Float) => t.float_data.len(),
+                Ok(T::Int64) => t.int64_data.len(),
+                Ok(T::Double) => t.double_data.len(),
+                Ok(T::Uint32 | T::Uint64) => t.uint64_data.len(),
+                _ => t.int32_data.len(),
+            };
+            n as u64
+        };
+        if stored != values || (!t.raw_data.is_empty() && t.raw_data.len() as u64 % bytes != 0) {
+            return Err(error(
+                name,
+                format!(
+                    "shape {:?} holds {values} values, its data {stored}",
+                    t.dims
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+thread_local! {
+    /// Whether this thread runs tract inside [`guarded`].
+    static GUARDED: Cell<bool> = const { Cell::new(false) };
+    /// The message of the panic [`guarded`] caught.
+    static CAUGHT: RefCell<Option<String>> = const { RefCell::new(None) };
+}
+
+/// Runs `f` (tract on a policy) so that a panic in it becomes `Err(message)`, printed nowhere:
+/// tract panics on some malformed models (`unimplemented!` corners) that pass every check here.
+/// The first call wraps the process's panic hook: inside `guarded` on this thread it keeps the
+/// message; elsewhere it calls the hook that was there before.
+fn guarded<T>(f: impl FnOnce() -> T) -> Result<T, String> {
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if GUARDED.get() {
+                let at = info
+                    .location()
+                    .map(|l| format!(" at {l}"))
+                    .unwrap_or_default();
+                let message = info.payload_as_str().unwrap_or("a panic");
+                CAUGHT.set(Some(format!("tract panicked: {message}{at}")));
+            } else {
+                previous(info)
+            }
+        }));
+    });
+    GUARDED.set(true);
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    GUARDED.set(false);
+    result.map_err(|_| CAUGHT.take().unwrap_or_else(|| "tract panicked".into()))
 }
 
 /// Checks the graph's declared input and output against the contract, before tract sees them

@@ -263,6 +263,72 @@ fn broken_files_are_refused_with_the_right_error() {
 }
 
 #[test]
+fn tensors_tract_cannot_hold_and_models_it_panics_on_are_refused_with_one_line_errors() {
+    let dir = TempDir::new("tensors");
+    let tensor_case = |name: &str, edit: fn(&mut pb::TensorProto)| {
+        edited(&dir, name, ObservationLayout::Lvs9, |m| {
+            edit(&mut m.graph.as_mut().unwrap().initializer[1])
+        })
+    };
+    let cases: [(&str, fn(&mut pb::TensorProto), &str); 5] = [
+        // tract-onnx 0.23 panics (`unimplemented!`) on a string tensor given as raw data.
+        (
+            "string.onnx",
+            |t| t.data_type = 8,
+            "data type 8 is not a number type",
+        ),
+        (
+            "short.onnx",
+            |t| {
+                t.raw_data.pop();
+            },
+            "holds 16 values, its data 15",
+        ),
+        (
+            "huge.onnx",
+            |t| t.dims = vec![1 << 20, 1 << 20],
+            "more than the 16777216 values",
+        ),
+        ("negative.onnx", |t| t.dims = vec![-16], "more than the"),
+        (
+            "external.onnx",
+            |t| {
+                t.data_location = Some(1);
+                t.raw_data.clear();
+            },
+            "its data is in another file",
+        ),
+    ];
+    for (name, edit, expected) in cases {
+        match Policy::load(&tensor_case(name, edit)) {
+            Err(e @ PolicyError::Tensor { .. }) => {
+                let msg = e.to_string();
+                assert!(msg.contains("tensor `layer0.bias`"), "{msg}");
+                assert!(msg.contains(expected), "{name}: {msg}");
+                assert!(!msg.contains('\n'), "{msg}");
+            }
+            other => panic!("{name}: {other:?}"),
+        }
+    }
+    // tract-hir 0.23 indexes past the inputs of a QLinearConv given a Gemm's three: the panic
+    // becomes the load error, and the process goes on.
+    let qconv = edited(&dir, "qconv.onnx", ObservationLayout::Lvs9, |m| {
+        m.graph.as_mut().unwrap().node[0].op_type = "QLinearConv".into()
+    });
+    for _ in 0..2 {
+        match Policy::load(&qconv) {
+            Err(e @ PolicyError::Load { .. }) => {
+                let msg = e.to_string();
+                assert!(msg.contains("tract panicked: index out of bounds"), "{msg}");
+                assert!(!msg.contains('\n'), "{msg}");
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+    assert!(Policy::load(&edited(&dir, "ok.onnx", ObservationLayout::Lvs9, |_| {})).is_ok());
+}
+
+#[test]
 fn act_refuses_a_wrong_observation_and_a_non_finite_action() {
     let dir = TempDir::new("act");
     let path = dir.file("p.onnx");
