@@ -189,14 +189,14 @@ fn effective_config(run: &RunArgs, matches: &ArgMatches) -> Result<TrainConfig> 
     Ok(config)
 }
 
+/// The commit checked out when training starts (the code a run after a rebuild trains with),
+/// with "+dirty" when tracked files differ from it.
 fn git_commit() -> Option<String> {
-    let out = std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .output()
-        .ok()?;
-    out.status
-        .success()
-        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+    let git = |args: &[&str]| std::process::Command::new("git").args(args).output().ok();
+    let head = git(&["rev-parse", "HEAD"]).filter(|o| o.status.success())?;
+    let head = String::from_utf8_lossy(&head.stdout).trim().to_string();
+    let clean = git(&["diff", "--quiet", "HEAD"]).is_some_and(|o| o.status.success());
+    Some(if clean { head } else { format!("{head}+dirty") })
 }
 
 /// What a finished trial hands back.
@@ -225,6 +225,7 @@ fn run() -> Result<()> {
         }
     };
     let run = RunArgs::from_arg_matches(&matches)?;
+    let commit = git_commit();
     if !PRESETS.contains(&run.preset.as_str()) {
         bail!(RunError::UnknownPreset(run.preset.clone()));
     }
@@ -383,7 +384,7 @@ fn run() -> Result<()> {
     provenance.insert("episodes".to_string(), config.episodes.to_string());
     provenance.insert("trial".to_string(), format!("{best} of {}", config.trials));
     provenance.insert("command".to_string(), args.join(" "));
-    if let Some(commit) = git_commit() {
+    if let Some(commit) = commit {
         provenance.insert("git_commit".to_string(), commit);
     }
     let contract = config.env.contract(provenance);
