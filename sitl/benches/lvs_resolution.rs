@@ -160,6 +160,8 @@ fn main() {
             let t = Instant::now();
             let out = lvs.process(&frame);
             lvs_us.push(t.elapsed().as_secs_f64() * 1e6);
+            // After the frame's output, as the companion does: not in the per-frame time.
+            lvs.acquire(&frame);
             let corners =
                 sitl::camera::views::marker_corners_ned_m(&scene.ugv, &ugv, camera.marker_side_m())
                     .map(|c| camera.project(&scene, &c));
