@@ -218,7 +218,7 @@ mod tests {
     }
 
     #[test]
-    fn acquire_runs_only_when_the_frame_found_nothing_and_once() {
+    fn acquire_runs_once_after_a_frame_that_found_nothing_and_a_skipped_one_leaves_no_track() {
         let camera = Camera::wide(320, 240);
         let mut rng = ChaCha8Rng::seed_from_u64(34);
         let frames = landing(&mut rng, &camera, 2, 80.0, 84.0, 0..0);
@@ -229,15 +229,9 @@ mod tests {
         assert_eq!(lvs.acquire(&frames[0].0), None, "already acquired");
         assert!(lvs.process(&frames[1].0).detection.is_some());
         assert_eq!(lvs.acquire(&frames[1].0), None, "tracked: nothing due");
-    }
-
-    #[test]
-    fn a_skipped_acquisition_leaves_nothing_to_track() {
-        let camera = Camera::wide(320, 240);
-        let mut rng = ChaCha8Rng::seed_from_u64(35);
-        let frames = landing(&mut rng, &camera, 2, 80.0, 84.0, 0..0);
-        let mut lvs = lvs();
+        lvs.reset();
         assert_eq!(lvs.process(&frames[0].0).detection, None);
+        // Its acquisition skipped: the next frame has nothing to track either.
         assert_eq!(lvs.process(&frames[1].0).detection, None);
         assert!(lvs.acquire(&frames[1].0).is_some());
     }
