@@ -5,7 +5,8 @@
 //!   complete frame is kept (the reassembler counts what it drops).
 //! - `dir:PATH`: the PNG/JPEG images of a folder in name order (e.g. `sitl --save-frames`), one
 //!   per control period of the wall clock, for replays and dry runs.
-//! - `v4l2:/dev/videoN`: not supported in this build (an error says so).
+//! - `v4l2:/dev/videoN`: a Linux camera (`crate::v4l2`): GREY or YUYV at the policy's frame size
+//!   and rate, the newest frame kept.
 
 use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
@@ -17,6 +18,8 @@ use std::time::{Duration, Instant};
 use image::GrayImage;
 use lvs::frame::{PixelFormat, Pushed, Reassembler, ReassemblerStats};
 use thiserror::Error;
+
+use crate::v4l2::V4l2Source;
 
 #[derive(Debug, Error)]
 pub enum CameraError {
@@ -36,8 +39,14 @@ pub enum CameraError {
     EmptyDir(PathBuf),
     #[error("cannot read the image {path}: {reason}")]
     Image { path: PathBuf, reason: String },
-    #[error("'{0}': V4L2 capture is not supported in this build (use udp: or dir:)")]
-    V4l2Unsupported(String),
+    #[error("{}: {what}: {source}", .device.display())]
+    V4l2 {
+        device: PathBuf,
+        what: &'static str,
+        source: std::io::Error,
+    },
+    #[error("{}: {reason}", .device.display())]
+    V4l2Unusable { device: PathBuf, reason: String },
 }
 
 /// One camera frame.
@@ -332,17 +341,23 @@ impl DirSource {
 pub enum CameraSource {
     Udp(UdpSource),
     Dir(DirSource),
+    V4l2(V4l2Source),
 }
 
 impl CameraSource {
-    /// Opens a source from its string; `rate_hz` paces a `dir:` replay.
-    pub fn open(spec: &str, rate_hz: f64) -> Result<Self, CameraError> {
+    /// Opens a source from its string; `rate_hz` paces a `dir:` replay and is asked of a V4L2
+    /// device, as is `size_px` (the policy's frame size).
+    pub fn open(spec: &str, rate_hz: f64, size_px: (u32, u32)) -> Result<Self, CameraError> {
         let unknown = || CameraError::UnknownSource(spec.to_string());
         let (scheme, rest) = spec.split_once(':').ok_or_else(unknown)?;
         match scheme {
             "udp" if rest.rsplit_once(':').is_some() => Ok(Self::Udp(UdpSource::bind(rest)?)),
             "dir" if !rest.is_empty() => Ok(Self::Dir(DirSource::open(Path::new(rest), rate_hz)?)),
-            "v4l2" => Err(CameraError::V4l2Unsupported(spec.to_string())),
+            "v4l2" if !rest.is_empty() => Ok(Self::V4l2(V4l2Source::open(
+                Path::new(rest),
+                rate_hz,
+                size_px,
+            )?)),
             _ => Err(unknown()),
         }
     }
@@ -353,13 +368,14 @@ impl CameraSource {
         match self {
             Self::Udp(s) => Ok(s.next_frame(timeout)),
             Self::Dir(s) => s.next_frame(timeout),
+            Self::V4l2(s) => Ok(s.next_frame(timeout)),
         }
     }
 
     /// A replay that has shown its last image.
     pub fn is_finished(&self) -> bool {
         match self {
-            Self::Udp(_) => false,
+            Self::Udp(_) | Self::V4l2(_) => false,
             Self::Dir(s) => s.next >= s.paths.len(),
         }
     }
@@ -368,6 +384,7 @@ impl CameraSource {
         match self {
             Self::Udp(s) => s.stats(),
             Self::Dir(s) => s.stats,
+            Self::V4l2(s) => s.stats(),
         }
     }
 }
@@ -377,20 +394,24 @@ mod tests {
     use super::*;
     use lvs::frame::{encode, FrameMeta};
 
+    const SIZE: (u32, u32) = (640, 480);
+
     #[test]
-    fn bad_source_strings_and_v4l2_are_clear_errors() {
-        for spec in ["", "udp", "udp:5600", "file:/x", "dir:"] {
+    fn bad_source_strings_are_clear_errors() {
+        for spec in ["", "udp", "udp:5600", "file:/x", "dir:", "v4l2:"] {
             assert!(
                 matches!(
-                    CameraSource::open(spec, 10.0),
+                    CameraSource::open(spec, 10.0, SIZE),
                     Err(CameraError::UnknownSource(_))
                 ),
                 "{spec}"
             );
         }
-        let e = CameraSource::open("v4l2:/dev/video0", 10.0).err().unwrap();
-        assert!(e.to_string().contains("not supported in this build"), "{e}");
-        let e = CameraSource::open("dir:/no/such/folder", 10.0)
+        let e = CameraSource::open("v4l2:/dev/null", 10.0, SIZE)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("not a V4L2 device"), "{e}");
+        let e = CameraSource::open("dir:/no/such/folder", 10.0, SIZE)
             .err()
             .unwrap();
         assert!(matches!(e, CameraError::Dir { .. }), "{e}");
@@ -401,7 +422,7 @@ mod tests {
         let probe = UdpSocket::bind("127.0.0.1:0").unwrap();
         let addr = probe.local_addr().unwrap();
         drop(probe);
-        let mut source = CameraSource::open(&format!("udp:{addr}"), 10.0).unwrap();
+        let mut source = CameraSource::open(&format!("udp:{addr}"), 10.0, SIZE).unwrap();
         let sender = UdpSocket::bind("127.0.0.1:0").unwrap();
         let mut datagram = Vec::new();
         for sequence in 0..3u32 {
@@ -453,7 +474,8 @@ mod tests {
                 std::fs::write(&path, "not an image").unwrap();
             }
         }
-        let mut source = CameraSource::open(&format!("dir:{}", dir.display()), 100.0).unwrap();
+        let mut source =
+            CameraSource::open(&format!("dir:{}", dir.display()), 100.0, SIZE).unwrap();
         let a = source.next_frame(Duration::from_secs(1)).unwrap().unwrap();
         let b = source.next_frame(Duration::from_secs(1)).unwrap().unwrap();
         assert_eq!(

@@ -827,8 +827,12 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<Summary> {
     let address =
         MavlinkAddress::parse(&args.mavlink).map_err(|e| anyhow::anyhow!("--mavlink: {e}"))?;
     let signing_key = args.signing.key()?;
-    let camera = CameraSource::open(&args.camera, contract.control_rate_hz)
-        .map_err(|e| anyhow::anyhow!("--camera: {e}"))?;
+    let camera = CameraSource::open(
+        &args.camera,
+        contract.control_rate_hz,
+        (contract.camera_width_px, contract.camera_height_px),
+    )
+    .map_err(|e| anyhow::anyhow!("--camera: {e}"))?;
     let log = match &args.log_dir {
         Some(dir) => Some(FrameLog::create(
             &dir.join("frames.csv"),

@@ -2,7 +2,8 @@
 //!
 //! A core plus parts, as MAVSDK: [`link`] owns the MAVLink connection ([`address`]), the
 //! heartbeat watchdog, commands and the telemetry cache; [`offboard`] streams setpoints through
-//! it. [`camera`] brings frames in; [`policy`] runs the ONNX actor; [`control`] is one period
+//! it. [`camera`] brings frames in (from a
+//! Linux camera through [`v4l2`]); [`policy`] runs the ONNX actor; [`control`] is one period
 //! from frame to velocity; [`supervisor`] holds the flight's thresholds and decides each period
 //! without I/O; [`flight`] is the state machine of the flight binary.
 
@@ -14,3 +15,4 @@ pub mod link;
 pub mod offboard;
 pub mod policy;
 pub mod supervisor;
+pub mod v4l2;
