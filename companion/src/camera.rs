@@ -10,9 +10,8 @@
 
 use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::{Arc, Condvar, Mutex};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use image::GrayImage;
@@ -20,6 +19,7 @@ use lvs::frame::{PixelFormat, Pushed, Reassembler, ReassemblerStats};
 use thiserror::Error;
 
 use crate::v4l2::V4l2Source;
+use crate::worker::Worker;
 
 #[derive(Debug, Error)]
 pub enum CameraError {
@@ -79,7 +79,6 @@ struct UdpShared {
     /// Wall time each completed frame arrived, by sequence (only the newest matters).
     completed_at: Mutex<Option<(u32, Instant)>>,
     ready: Condvar,
-    stop: AtomicBool,
 }
 
 /// The camera socket's receive buffer, bytes: a 640x480 frame is ~300 kB of datagrams sent in
@@ -129,7 +128,7 @@ fn enlarge_receive_buffer(socket: &UdpSocket) -> std::io::Result<usize> {
 /// The LVSF stream.
 pub struct UdpSource {
     shared: Arc<UdpShared>,
-    thread: Option<JoinHandle<()>>,
+    _receiver: Worker,
 }
 
 impl UdpSource {
@@ -154,46 +153,43 @@ impl UdpSource {
             reassembler: Mutex::new(Reassembler::default()),
             completed_at: Mutex::new(None),
             ready: Condvar::new(),
-            stop: AtomicBool::new(false),
         });
         let s = Arc::clone(&shared);
-        let thread = std::thread::Builder::new()
-            .name("camera-rx".into())
-            .spawn(move || {
-                let mut buf = vec![0u8; 65_536];
-                while !s.stop.load(Ordering::Relaxed) {
-                    let n = match socket.recv(&mut buf) {
-                        Ok(n) => n,
-                        Err(e)
-                            if matches!(
-                                e.kind(),
-                                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                            ) =>
-                        {
-                            continue
-                        }
-                        Err(e) => {
-                            tracing::error!(error = %e, "camera socket failed");
-                            return;
-                        }
-                    };
-                    let pushed = s
-                        .reassembler
-                        .lock()
-                        .unwrap_or_else(|e| e.into_inner())
-                        .push(&buf[..n]);
-                    if let Pushed::Completed(sequence) = pushed {
-                        *s.completed_at.lock().unwrap_or_else(|e| e.into_inner()) =
-                            Some((sequence, Instant::now()));
-                        s.ready.notify_all();
+        let receiver = Worker::spawn("camera-rx", move |stop| {
+            let mut buf = vec![0u8; 65_536];
+            while !stop.load(Ordering::Relaxed) {
+                let n = match socket.recv(&mut buf) {
+                    Ok(n) => n,
+                    Err(e)
+                        if matches!(
+                            e.kind(),
+                            std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                        ) =>
+                    {
+                        continue
                     }
+                    Err(e) => {
+                        tracing::error!(error = %e, "camera socket failed");
+                        return;
+                    }
+                };
+                let pushed = s
+                    .reassembler
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .push(&buf[..n]);
+                if let Pushed::Completed(sequence) = pushed {
+                    *s.completed_at.lock().unwrap_or_else(|e| e.into_inner()) =
+                        Some((sequence, Instant::now()));
+                    s.ready.notify_all();
                 }
-            })
-            .map_err(bind_error)?;
+            }
+        })
+        .map_err(bind_error)?;
         tracing::info!(%addr, "camera: receiving the LVSF stream");
         Ok(Self {
             shared,
-            thread: Some(thread),
+            _receiver: receiver,
         })
     }
 
@@ -252,15 +248,6 @@ impl UdpSource {
             frames: s.completed,
             dropped: s.superseded + s.dropped_incomplete,
             malformed: s.malformed,
-        }
-    }
-}
-
-impl Drop for UdpSource {
-    fn drop(&mut self) {
-        self.shared.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
         }
     }
 }

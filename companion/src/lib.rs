@@ -16,3 +16,4 @@ pub mod offboard;
 pub mod policy;
 pub mod supervisor;
 pub mod v4l2;
+pub mod worker;

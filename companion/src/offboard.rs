@@ -5,7 +5,6 @@
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::{
@@ -14,6 +13,7 @@ use mavlink::dialects::common::{
 use thiserror::Error;
 
 use crate::link::{Link, LinkError, Px4Mode};
+use crate::worker::Worker;
 
 /// type_mask for a velocity-only setpoint in MAV_FRAME_LOCAL_NED: position, acceleration, yaw and
 /// yaw rate ignored (3527, px4-interop.md section 4).
@@ -54,7 +54,6 @@ struct Shared {
     link: Arc<Link>,
     setpoint: Mutex<Option<([f32; 3], Instant)>>,
     streaming: AtomicBool,
-    stop: AtomicBool,
 }
 
 impl Shared {
@@ -69,8 +68,8 @@ impl Shared {
         Ok(())
     }
 
-    fn stream_loop(&self) {
-        while !self.stop.load(Ordering::Relaxed) {
+    fn stream_loop(&self, stop: &AtomicBool) {
+        while !stop.load(Ordering::Relaxed) {
             if self.streaming.load(Ordering::Relaxed) {
                 let due = self
                     .setpoint
@@ -91,7 +90,7 @@ impl Shared {
 /// Streams the current velocity setpoint while started.
 pub struct Offboard {
     shared: Arc<Shared>,
-    thread: Option<JoinHandle<()>>,
+    _stream: Option<Worker>,
 }
 
 impl Offboard {
@@ -100,14 +99,13 @@ impl Offboard {
             link,
             setpoint: Mutex::new(None),
             streaming: AtomicBool::new(false),
-            stop: AtomicBool::new(false),
         });
         let s = Arc::clone(&shared);
-        let thread = std::thread::Builder::new()
-            .name("offboard".into())
-            .spawn(move || s.stream_loop())
-            .ok();
-        Self { shared, thread }
+        let stream = Worker::spawn("offboard", move |stop| s.stream_loop(stop)).ok();
+        Self {
+            shared,
+            _stream: stream,
+        }
     }
 
     /// Sets the velocity to fly (NED, m/s); while streaming it goes out at once (the latency
@@ -158,15 +156,6 @@ impl Offboard {
     pub fn stop_streaming(&self) {
         if self.shared.streaming.swap(false, Ordering::Relaxed) {
             tracing::info!("setpoint stream stopped");
-        }
-    }
-}
-
-impl Drop for Offboard {
-    fn drop(&mut self) {
-        self.shared.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
         }
     }
 }

@@ -12,14 +12,14 @@ use std::io;
 use std::os::fd::{AsRawFd, RawFd};
 use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::{Arc, Condvar, Mutex};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use image::GrayImage;
 
 use crate::camera::{CameraError, CameraFrame, CameraStats};
+use crate::worker::Worker;
 
 /// Buffers the driver fills in turn: one being copied, the others filling.
 pub const N_BUFFERS: u32 = 4;
@@ -523,14 +523,13 @@ fn buffer(index: u32) -> Buffer {
 struct Shared {
     latest: Mutex<Option<CameraFrame>>,
     ready: Condvar,
-    stop: AtomicBool,
     stats: Mutex<CameraStats>,
 }
 
 /// The V4L2 camera: a capture thread and the newest frame it copied.
 pub struct V4l2Source {
     shared: Arc<Shared>,
-    thread: Option<JoinHandle<()>>,
+    _capture: Worker,
 }
 
 impl V4l2Source {
@@ -541,16 +540,13 @@ impl V4l2Source {
         let shared = Arc::new(Shared {
             latest: Mutex::new(None),
             ready: Condvar::new(),
-            stop: AtomicBool::new(false),
             stats: Mutex::new(CameraStats::default()),
         });
         let s = Arc::clone(&shared);
         let path: PathBuf = device.to_path_buf();
-        let thread = std::thread::Builder::new()
-            .name("camera-v4l2".into())
-            .spawn(move || {
+        let capture = Worker::spawn("camera-v4l2", move |stop| {
                 let mut last_sequence: Option<u32> = None;
-                while !s.stop.load(Ordering::Relaxed) {
+                while !stop.load(Ordering::Relaxed) {
                     let captured = match dev.capture(Duration::from_millis(100)) {
                         Ok(Some(c)) => c,
                         Ok(None) => continue,
@@ -586,7 +582,7 @@ impl V4l2Source {
             })?;
         Ok(Self {
             shared,
-            thread: Some(thread),
+            _capture: capture,
         })
     }
 
@@ -602,15 +598,6 @@ impl V4l2Source {
 
     pub fn stats(&self) -> CameraStats {
         *self.shared.stats.lock().unwrap_or_else(|e| e.into_inner())
-    }
-}
-
-impl Drop for V4l2Source {
-    fn drop(&mut self) {
-        self.shared.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
     }
 }
 
