@@ -838,8 +838,8 @@ impl MarkerDetector {
     /// the straight template views of the sizes the marker can have there (if that finds nothing,
     /// the same features against every view of those sizes: an oblique marker); the result is in
     /// frame pixels as [`MarkerDetector::detect`]'s, with the same checks. A fraction of an
-    /// acquisition's cost (see the `lvs` benchmark); when it fails the caller can acquire in the
-    /// same frame (as [`crate::LandingVisionSystem::process`] does). Deterministic; never
+    /// acquisition's cost (see the `lvs` benchmark); when it fails the caller can acquire (as
+    /// [`crate::LandingVisionSystem::acquire`] does, after the frame's output). Deterministic; never
     /// panics, whatever `previous` holds.
     pub fn track(&mut self, frame: &GrayImage, previous: &Detection) -> Option<Detection> {
         let corners = previous
