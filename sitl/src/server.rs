@@ -379,7 +379,6 @@ fn unix_us() -> u64 {
         .map_or(0, |d| d.as_micros() as u64)
 }
 
-/// Mirrors the PX4 parameters that the controller reads into the world's controller.
 /// One log line of a link's signing counts (`what`: "signing totals" at exit, "signing counts"
 /// when rejections grew), if it signs.
 fn log_signing_counts(link: &Link, what: &str) {
@@ -397,6 +396,7 @@ fn log_signing_counts(link: &Link, what: &str) {
     }
 }
 
+/// Mirrors the PX4 parameters that the controller reads into the world's controller.
 fn apply_params(params: &Params, control: &mut ControlParams) {
     control.xy_vel_max_m_s = params.get(Param::MpcXyVelMax);
     control.z_vel_max_up_m_s = params.get(Param::MpcZVelMaxUp);
