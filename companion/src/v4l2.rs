@@ -12,7 +12,7 @@ use std::io;
 use std::os::fd::{AsRawFd, RawFd};
 use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
@@ -526,6 +526,41 @@ struct Shared {
     stats: Mutex<CameraStats>,
 }
 
+impl Shared {
+    /// The capture thread: every frame the device fills is counted and becomes the newest.
+    fn capture_loop(&self, device: &Device, path: &Path, stop: &AtomicBool) {
+        let mut last_sequence: Option<u32> = None;
+        while !stop.load(Ordering::Relaxed) {
+            let frame = match device.capture(Duration::from_millis(100)) {
+                Ok(Some(Ok(frame))) => frame,
+                Ok(Some(Err(flags))) => {
+                    self.stats
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .malformed += 1;
+                    tracing::debug!(flags, "camera: the driver flagged a frame corrupt");
+                    continue;
+                }
+                Ok(None) => continue,
+                Err(e) => {
+                    tracing::error!(device = %path.display(), error = %e, "camera: V4L2 capture failed");
+                    return;
+                }
+            };
+            // The driver's sequence counts the frames it captured, also those it dropped.
+            let skipped =
+                last_sequence.map_or(0, |l| frame.sequence.wrapping_sub(l).saturating_sub(1));
+            last_sequence = Some(frame.sequence);
+            let mut stats = self.stats.lock().unwrap_or_else(|e| e.into_inner());
+            let mut latest = self.latest.lock().unwrap_or_else(|e| e.into_inner());
+            stats.frames += 1;
+            stats.dropped += u64::from(skipped) + u64::from(latest.is_some());
+            *latest = Some(frame);
+            self.ready.notify_all();
+        }
+    }
+}
+
 /// The V4L2 camera: a capture thread and the newest frame it copied.
 pub struct V4l2Source {
     shared: Arc<Shared>,
@@ -544,42 +579,12 @@ impl V4l2Source {
         });
         let s = Arc::clone(&shared);
         let path: PathBuf = device.to_path_buf();
-        let capture = Worker::spawn("camera-v4l2", move |stop| {
-                let mut last_sequence: Option<u32> = None;
-                while !stop.load(Ordering::Relaxed) {
-                    let captured = match dev.capture(Duration::from_millis(100)) {
-                        Ok(Some(c)) => c,
-                        Ok(None) => continue,
-                        Err(e) => {
-                            tracing::error!(device = %path.display(), error = %e, "camera: V4L2 capture failed");
-                            return;
-                        }
-                    };
-                    let mut stats = s.stats.lock().unwrap_or_else(|e| e.into_inner());
-                    let frame = match captured {
-                        Ok(frame) => frame,
-                        Err(flags) => {
-                            stats.malformed += 1;
-                            tracing::debug!(flags, "camera: the driver flagged a frame corrupt");
-                            continue;
-                        }
-                    };
-                    // The driver's sequence counts the frames it captured, also those it dropped.
-                    let skipped = last_sequence.map_or(0, |l| frame.sequence.wrapping_sub(l).saturating_sub(1));
-                    last_sequence = Some(frame.sequence);
-                    stats.frames += 1;
-                    stats.dropped += u64::from(skipped);
-                    let mut latest = s.latest.lock().unwrap_or_else(|e| e.into_inner());
-                    stats.dropped += u64::from(latest.is_some());
-                    *latest = Some(frame);
-                    s.ready.notify_all();
-                }
-            })
+        let capture = Worker::spawn("camera-v4l2", move |stop| s.capture_loop(&dev, &path, stop))
             .map_err(|source| CameraError::V4l2 {
-                device: device.to_path_buf(),
-                what: "cannot start the capture thread",
-                source,
-            })?;
+            device: device.to_path_buf(),
+            what: "cannot start the capture thread",
+            source,
+        })?;
         Ok(Self {
             shared,
             _capture: capture,
