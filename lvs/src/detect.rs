@@ -667,6 +667,18 @@ enum Search {
     Candidate,
 }
 
+/// A region search's frame region and resampling (see [`TrackParams`]).
+#[derive(Clone, Copy, Debug)]
+struct SearchRegion {
+    region: resample::Region,
+    /// The expected marker side, frame pixels.
+    side_px: f64,
+    /// Times the region is upscaled 2x (0: none).
+    doublings: u32,
+    /// Searched pixels per frame pixel.
+    scale: f64,
+}
+
 /// Which template descriptors a search matches against.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Views {
@@ -855,15 +867,36 @@ impl MarkerDetector {
     /// border if that is more), clipped to the frame and resampled as [`TrackParams`]
     /// describes, with the ORB of `purpose`, against the straight template views of the sides
     /// in `window` x the expected side, then every view of them.
-    fn search_near(
-        &mut self,
-        frame: &GrayImage,
+    /// The frame pixels [`MarkerDetector::track`] reads for `previous` in a `w` x `h` frame:
+    /// `[x0, y0, x1, y1)` (None when it would search nothing). A frame that holds the right
+    /// pixels there and anything elsewhere tracks exactly as the whole frame does.
+    pub fn tracking_region(&self, w: u32, h: u32, previous: &Detection) -> Option<[u32; 4]> {
+        let corners = previous
+            .corners_px
+            .map(|c| [f64::from(c[0]), f64::from(c[1])]);
+        let expansion = self.params.tracking.roi_expansion;
+        let r = self
+            .search_region(w, h, corners, expansion, Search::Tracking)?
+            .region;
+        let corner = |a: usize, b: usize| u32::try_from(a + b).ok();
+        Some([
+            r.x0 as u32,
+            r.y0 as u32,
+            corner(r.x0, r.width)?,
+            corner(r.y0, r.height)?,
+        ])
+    }
+
+    /// Where and how [`MarkerDetector::search_near`] searches around `corners`: the frame
+    /// region and its resampling.
+    fn search_region(
+        &self,
+        w: u32,
+        h: u32,
         corners: [Point; 4],
         expansion: f64,
-        window: [f64; 2],
         purpose: Search,
-    ) -> Option<Detection> {
-        let (w, h) = frame.dimensions();
+    ) -> Option<SearchRegion> {
         if !self.accepts(w, h) {
             return None;
         }
@@ -910,11 +943,10 @@ impl MarkerDetector {
         );
         // ORB keeps no keypoint within its border of the searched image: an upper bound of it
         // (the rotated 31 px pattern reaches patch / 2 x sqrt 2), in frame pixels.
-        let roi_orb = match purpose {
-            Search::Tracking => &mut self.track_orb,
-            Search::Candidate => &mut self.candidate_orb,
+        let orb = match purpose {
+            Search::Tracking => self.track_orb.params(),
+            Search::Candidate => self.candidate_orb.params(),
         };
-        let orb = roi_orb.params().clone();
         let border_px = (orb.edge_threshold_px as f64)
             .max((orb.patch_size_px as f64 / 2.0 * std::f64::consts::SQRT_2).ceil())
             / scale;
@@ -933,11 +965,43 @@ impl MarkerDetector {
         if width == 0 || height == 0 {
             return None;
         }
-        let region = resample::Region {
+        Some(SearchRegion {
+            region: resample::Region {
+                x0,
+                y0,
+                width,
+                height,
+            },
+            side_px,
+            doublings,
+            scale,
+        })
+    }
+
+    fn search_near(
+        &mut self,
+        frame: &GrayImage,
+        corners: [Point; 4],
+        expansion: f64,
+        window: [f64; 2],
+        purpose: Search,
+    ) -> Option<Detection> {
+        let (w, h) = frame.dimensions();
+        let SearchRegion {
+            region,
+            side_px,
+            doublings,
+            scale,
+        } = self.search_region(w, h, corners, expansion, purpose)?;
+        let resample::Region {
             x0,
             y0,
             width,
             height,
+        } = region;
+        let orb = match purpose {
+            Search::Tracking => self.track_orb.params().clone(),
+            Search::Candidate => self.candidate_orb.params().clone(),
         };
         let (out_w, out_h) = if doublings > 0 {
             (width << doublings, height << doublings)

@@ -119,6 +119,28 @@ impl LandingVisionSystem {
         }
     }
 
+    /// The pixels the next [`LandingVisionSystem::process`] of a `w` x `h` frame reads:
+    /// `[x0, y0, x1, y1)`, the tracking region around the previous detection; None when it
+    /// would read none (nothing to track: the frame's output is "not found" and
+    /// [`LandingVisionSystem::acquire`], which reads every pixel, follows). With the default
+    /// `darken` of 0 the state reads no pixel itself; with a darkened background it reads them
+    /// all, and this is the whole frame.
+    pub fn region_to_process(&self, w: u32, h: u32) -> Option<[u32; 4]> {
+        let (previous, size) = self.previous.as_ref()?;
+        if *size != (w, h) {
+            return None;
+        }
+        if self.params.darken > 0.0 {
+            return Some([0, 0, w, h]);
+        }
+        self.detector.tracking_region(w, h, previous)
+    }
+
+    /// Whether [`LandingVisionSystem::acquire`] will search the frame last processed.
+    pub fn acquisition_due(&self) -> bool {
+        self.acquisition_due
+    }
+
     /// Searches the whole of `frame`, the frame last given to [`LandingVisionSystem::process`],
     /// if that found nothing (else does nothing): where it finds the marker is where the next
     /// frame is tracked. Returns the detection it made, `None` when it was not due or found

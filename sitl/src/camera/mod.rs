@@ -23,6 +23,8 @@ mod sensor;
 mod texture;
 pub mod views;
 
+use std::ops::Range;
+
 use image::GrayImage;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use thiserror::Error;
@@ -384,7 +386,7 @@ impl Camera {
         let width = w as usize;
         let pixels: &mut [u8] = out;
         for (v, row) in pixels.chunks_exact_mut(width).enumerate() {
-            self.render_row(&setup, v, row);
+            self.render_row(&setup, v, row, 0..width);
         }
         let p = &self.params;
         sensor::box_blur(
@@ -401,6 +403,37 @@ impl Camera {
             p.noise_std as f32,
             &mut self.noise,
         );
+    }
+
+    /// Whether [`Camera::render_region`] can render part of a frame: each pixel then depends
+    /// on the scene alone (no sensor noise, whose draws run row by row; no blur, which mixes
+    /// neighbours).
+    pub fn renders_regions(&self) -> bool {
+        self.params.noise_std == 0.0 && self.params.blur_radius_px == 0
+    }
+
+    /// Renders the pixels `[x0, y0, x1, y1)` of the world's frame into `out` (of the camera's
+    /// size; a whole frame is rendered, as [`Camera::render`], if it is not or if the camera
+    /// cannot render regions): each the value the whole frame's render gives it, bit for bit.
+    /// Pixels outside the region may be rendered too; the others keep what `out` held.
+    pub fn render_region(&mut self, world: &World, out: &mut GrayImage, region: [u32; 4]) {
+        let (w, h) = (self.params.width_px, self.params.height_px);
+        if out.dimensions() != (w, h) || !self.renders_regions() {
+            return self.render(world, out);
+        }
+        let setup = self.setup(&Scene::of(world));
+        let width = w as usize;
+        let [x0, y0, x1, y1] = region.map(|v| v as usize);
+        let (x1, y1) = (x1.min(width), y1.min(h as usize));
+        if x0 >= x1 || y0 >= y1 {
+            return;
+        }
+        let gain = self.params.exposure_gain as f32;
+        let pixels: &mut [u8] = out;
+        for (v, row) in pixels.chunks_exact_mut(width).enumerate().take(y1).skip(y0) {
+            self.render_row(&setup, v, row, x0..x1);
+            sensor::expose(&mut row[x0..x1], x1 - x0, gain, 0.0, &mut self.noise);
+        }
     }
 
     fn setup(&self, scene: &Scene) -> FrameSetup {
@@ -527,7 +560,9 @@ impl Camera {
         }
     }
 
-    fn render_row(&self, s: &FrameSetup, v: usize, row: &mut [u8]) {
+    /// Renders row `v`: at least its pixels in `columns`, each as the whole row's render gives it
+    /// (the ground's spans start where they would for the whole row).
+    fn render_row(&self, s: &FrameSetup, v: usize, row: &mut [u8], columns: Range<usize>) {
         let vf = v as f32;
         let ray_row = along(&s.ray0, &s.ray_dv, vf);
         let (u0, u1) = if (s.ugv_rows.0..s.ugv_rows.1).contains(&v) {
@@ -536,9 +571,10 @@ impl Camera {
             (0, 0)
         };
         let u1 = u1.max(u0);
-        self.ground_span(s, &ray_row, 0, &mut row[..u0]);
+        self.ground_span(s, &ray_row, 0, &mut row[..u0], &columns);
         let ugv_row = along(&s.ugv_ray0, &s.ugv_dv, vf);
-        for (u, p) in row.iter_mut().enumerate().take(u1).skip(u0) {
+        let (first, end) = (u0.max(columns.start), u1.min(columns.end));
+        for (u, p) in row.iter_mut().enumerate().take(end).skip(first) {
             let uf = u as f32;
             let e = along(&ugv_row, &s.ugv_du, uf);
             *p = match self.ugv_gray(s, &e) {
@@ -552,21 +588,34 @@ impl Camera {
                 },
             };
         }
-        self.ground_span(s, &ray_row, u1, &mut row[u1..]);
+        self.ground_span(s, &ray_row, u1, &mut row[u1..], &columns);
     }
 
-    /// Renders the ground (or sky) into `pixels`, the row's pixels from column `first` on. The
-    /// ground point is computed exactly at the ends of spans of up to [`MAX_SPAN_PX`] pixels
-    /// and stepped linearly in between; a span is halved while the perspective could bend the
-    /// line between its ends by more than [`MAX_CHORD_ERROR_TEXELS`].
-    fn ground_span(&self, s: &FrameSetup, ray_row: &V3, first: usize, pixels: &mut [u8]) {
+    /// Renders the ground (or sky) into `pixels`, the row's pixels from column `first` on, the
+    /// spans that hold a pixel of `columns`. The ground point is computed exactly at the ends
+    /// of spans of up to [`MAX_SPAN_PX`] pixels and stepped linearly in between; a span is
+    /// halved while the perspective could bend the line between its ends by more than
+    /// [`MAX_CHORD_ERROR_TEXELS`].
+    fn ground_span(
+        &self,
+        s: &FrameSetup,
+        ray_row: &V3,
+        first: usize,
+        pixels: &mut [u8],
+        columns: &Range<usize>,
+    ) {
         let at = |u: usize| self.ground_point(s, &along(ray_row, &s.ray_du, u as f32));
-        let mut start = at(first);
+        let mut start = None;
         for (k, span) in pixels.chunks_mut(MAX_SPAN_PX).enumerate() {
             let u = first + k * MAX_SPAN_PX;
+            if u + span.len() <= columns.start || u >= columns.end {
+                start = None;
+                continue;
+            }
             let end = at(u + span.len());
-            self.ground_fill(s, ray_row, u, span, start, end);
-            start = end;
+            let begin = start.unwrap_or_else(|| at(u));
+            self.ground_fill(s, ray_row, u, span, begin, end);
+            start = Some(end);
         }
     }
 
