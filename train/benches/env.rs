@@ -1,10 +1,14 @@
-//! Environment throughput on one core, camera and LVS included: `LandingEnv` flies seeded
-//! episodes of the `frontier` task type (random UGV speed, acceleration, turn and wind) with
-//! the PID baseline as the controller, until `ENV_BENCH_STEPS` steps (default 2,000) are done.
-//! Prints the steps per second (resets included, as training pays them) and where the time
-//! goes: the same episodes' scenes are rendered again and their frames run through a fresh
-//! LVS, timed apart (render, LVS tracking frames, LVS acquisition frames); physics, take-off
-//! and the rest are the remainder. Goal: >= 2,000 steps per second.
+//! Environment throughput, camera and LVS included, in one run:
+//! - the single env with whole frames (`partial_frames` and `skip_blind_acquisitions` off),
+//! - the single env as training runs it (both on: the same observations, fewer pixels),
+//! - the vectorized env (`VecEnv`) of `ENV_BENCH_ENVS` envs (default 8) over both cores,
+//!
+//! each flying seeded episodes of the `frontier` task type (random UGV speed, acceleration,
+//! turn and wind) with the PID baseline, and with uniformly random actions (what early training
+//! flies: the marker mostly lost), `ENV_BENCH_STEPS` steps each (default 2,000). Steps per
+//! second count resets, as training pays them. Then where the time of the whole-frame env goes:
+//! the same episodes' scenes rendered again and their frames run through a fresh LVS, timed
+//! apart. Goals: >= 1,000 steps/s on one core, >= 2,000 on two.
 //!
 //! `cargo bench -p train --bench env`
 
@@ -14,11 +18,14 @@ use std::time::Instant;
 use image::GrayImage;
 use lvs::state::StateParams;
 use lvs::{DetectorParams, LandingVisionSystem, MarkerTemplate};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use sitl::camera::{Camera, Scene};
 use sitl::world::Scenario;
 use train::baseline::PidParams;
 use train::env::{EnvParams, LandingEnv};
 use train::evaluate::{PidPilot, Pilot};
+use train::vec_env::VecEnv;
 
 /// One episode as flown: the scene and the frame of every observation.
 struct Episode {
@@ -26,17 +33,97 @@ struct Episode {
     frames: Vec<GrayImage>,
 }
 
+/// Who flies.
+#[derive(Clone, Copy, PartialEq)]
+enum Flyer {
+    Pid,
+    Random,
+}
+
+/// Steps `n_envs` envs of `params` (one: a plain `LandingEnv` in this thread) over `threads`
+/// threads until `target_steps` steps are done; steps per second.
+fn throughput(
+    params: &EnvParams,
+    flyer: Flyer,
+    n_envs: usize,
+    threads: usize,
+    target_steps: usize,
+) -> f64 {
+    let scenario = Scenario::frontier();
+    let mut envs = VecEnv::new(params, n_envs, threads).expect("default env");
+    let mut pilots: Vec<PidPilot> = (0..n_envs)
+        .map(|_| PidPilot::new(PidParams::default(), params))
+        .collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut next_seed = 0u64;
+    let start = Instant::now();
+    let mut obs: Vec<Vec<f32>> = (0..n_envs)
+        .map(|i| {
+            next_seed += 1;
+            pilots[i].reset();
+            envs.reset(i, &scenario.sample(next_seed), next_seed)
+        })
+        .collect();
+    let mut steps = 0;
+    while steps < target_steps {
+        let actions: Vec<[f32; 3]> = (0..n_envs)
+            .map(|i| match flyer {
+                Flyer::Pid => pilots[i]
+                    .act(envs.env(i), &obs[i])
+                    .expect("the PID never fails"),
+                Flyer::Random => [0; 3].map(|_| rng.random_range(-1.0f32..=1.0)),
+            })
+            .collect();
+        for (i, step) in envs.step(black_box(&actions)).into_iter().enumerate() {
+            steps += 1;
+            obs[i] = if step.done {
+                next_seed += 1;
+                pilots[i].reset();
+                envs.reset(i, &scenario.sample(next_seed), next_seed)
+            } else {
+                step.obs
+            };
+        }
+    }
+    steps as f64 / start.elapsed().as_secs_f64()
+}
+
 fn main() {
     let target_steps: usize = std::env::var("ENV_BENCH_STEPS")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(2_000);
+    let n_envs: usize = std::env::var("ENV_BENCH_ENVS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(8);
     let params = EnvParams::default();
-    let mut env = LandingEnv::new(params.clone()).expect("default env");
-    let mut pilot = PidPilot::new(PidParams::default(), &params);
-    let scenario = Scenario::frontier();
+    let whole = EnvParams {
+        partial_frames: false,
+        skip_blind_acquisitions: false,
+        ..params.clone()
+    };
+    let threads = std::thread::available_parallelism().map_or(2, |n| n.get());
+    println!(
+        "env steps/s, frontier tasks, {}x{} camera, {} Hz, {target_steps} steps each:",
+        params.camera.width_px, params.camera.height_px, params.control_rate_hz
+    );
+    println!("{:<48} {:>10} {:>10}", "", "PID", "random");
+    let vectorized = format!("VecEnv of {n_envs}, {threads} threads");
+    for (name, params, n, t) in [
+        ("single env, whole frames (1 core)", &whole, 1, 1),
+        ("single env, as training runs it (1 core)", &params, 1, 1),
+        (vectorized.as_str(), &params, n_envs, threads),
+    ] {
+        let pid = throughput(params, Flyer::Pid, n, t, target_steps);
+        let random = throughput(params, Flyer::Random, n, t, target_steps);
+        println!("{name:<48} {pid:>10.0} {random:>10.0}");
+    }
 
-    // 1. The env as training runs it.
+    // Where the whole-frame env's time goes: its episodes, recorded.
+    let mut env = LandingEnv::new(whole.clone()).expect("default env");
+    let mut pilot = PidPilot::new(PidParams::default(), &whole);
+    let scenario = Scenario::frontier();
     let mut steps = 0;
     let mut episodes = Vec::new();
     let mut ends = [0usize; 2];
@@ -119,18 +206,11 @@ fn main() {
     let pct = |s: f64| 100.0 * s / wall_s;
     let per_frame_us = |s: f64, n: usize| if n == 0 { 0.0 } else { s * 1e6 / n as f64 };
     println!(
-        "env: {steps} steps in {} episodes ({} successes, {} failures), PID pilot, frontier \
-         tasks, {}x{} camera, {} Hz",
+        "single env, whole frames, PID: {steps} steps in {} episodes ({} successes, {} \
+         failures), {:.1} us per step:",
         episodes.len(),
         ends[1],
         ends[0],
-        params.camera.width_px,
-        params.camera.height_px,
-        params.control_rate_hz
-    );
-    println!(
-        "  {:.0} steps/s on one core ({:.1} us per step, resets included; goal 2,000)",
-        steps as f64 / wall_s,
         wall_s * 1e6 / steps as f64
     );
     println!(

@@ -33,6 +33,7 @@ fn main() {
                             ..Default::default()
                         },
                         n_obs,
+                        n_obs,
                         n_act,
                         1,
                     ),
@@ -41,6 +42,7 @@ fn main() {
                             hidden: hidden.clone(),
                             ..Default::default()
                         },
+                        n_obs,
                         n_obs,
                         n_act,
                         1,

@@ -24,7 +24,7 @@ use lvs::{DetectorParams, LandingVisionSystem, LvsOutput, MarkerTemplate};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use sitl::autopilot::{Autopilot, VehicleView};
-use sitl::camera::{Camera, CameraError, CameraParams};
+use sitl::camera::{Camera, CameraError, CameraParams, Scene};
 use sitl::params::Params;
 use sitl::world::{
     EpisodeEnd, EpisodeSpec, Outcome, Scenario, TrajectorySetpoint, World, WorldParams,
@@ -51,6 +51,12 @@ pub struct RewardParams {
     /// r_c (eq. 6) counts the cells of the 3x3 state whose value exceeds this (default 0: every
     /// cell the marker's highlighted box covers any part of).
     pub rc_cell_threshold: f32,
+    /// Progress reward per metre (default 0: eqs. 5-6 as written). Added to every step's
+    /// reward: this much times the decrease, in that step, of the true distance between the
+    /// UAV and the marker (drone racing's progress reward; with gamma near 1, potential-based
+    /// shaping, Ng et al. 1999). It reads the simulator's true state, so it exists in training
+    /// only; the policy never sees it.
+    pub progress_per_m: f32,
 }
 
 impl Default for RewardParams {
@@ -60,6 +66,7 @@ impl Default for RewardParams {
             failure: -100.0,
             step_penalty: 2.0,
             rc_cell_threshold: 0.0,
+            progress_per_m: 0.0,
         }
     }
 }
@@ -124,6 +131,16 @@ pub struct EnvParams {
     /// The texture is built once per env, since building one costs tens of milliseconds; the
     /// noise restarts from this seed every episode.
     pub camera_seed: u64,
+    /// Render only the pixels the LVS reads (default true): while it tracks, the tracking
+    /// region; the whole frame when it acquires. The observations are those of whole frames,
+    /// bit for bit (tested); a camera with noise or blur always renders whole frames.
+    pub partial_frames: bool,
+    /// Skip the LVS's acquisition on frames in which no part of the marker is in view (default
+    /// true): it would find nothing there unless the LVS false-detected the marker in the
+    /// ground, which it did on none of the recorded episodes of the test that compares the
+    /// observations with and without this; it saves the acquisitions of a UAV that has lost
+    /// the UGV, the most expensive frames of early training.
+    pub skip_blind_acquisitions: bool,
 }
 
 impl Default for EnvParams {
@@ -137,6 +154,8 @@ impl Default for EnvParams {
             max_episode_s: 30.0,
             reward: RewardParams::default(),
             camera_seed: 0,
+            partial_frames: true,
+            skip_blind_acquisitions: true,
         }
     }
 }
@@ -285,6 +304,9 @@ impl EnvParams {
     }
 }
 
+/// Length of [`LandingEnv::privileged`].
+pub const PRIVILEGED_LEN: usize = 6;
+
 /// The result of one control step.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Step {
@@ -312,6 +334,8 @@ pub struct LandingEnv {
     observer: Observer,
     world: World,
     frame: GrayImage,
+    /// Whether every pixel of `frame` is rendered (see `EnvParams::partial_frames`).
+    frame_complete: bool,
     lvs_output: LvsOutput,
     obs: Vec<f32>,
     end: Option<EpisodeEnd>,
@@ -347,6 +371,7 @@ impl LandingEnv {
                 params.control_dt_s(),
             ),
             frame: GrayImage::new(params.camera.width_px, params.camera.height_px),
+            frame_complete: false,
             lvs_output: LvsOutput {
                 state: [0.0; STATE_LEN],
                 detection: None,
@@ -407,10 +432,28 @@ impl LandingEnv {
 
     /// Renders the frame, runs the LVS and builds the observation; then the LVS's acquisition
     /// if the frame found nothing, where the companion runs it (after the frame's setpoint).
+    /// With `partial_frames` only the pixels the LVS reads are rendered: the tracking region
+    /// first, the rest of the frame when the acquisition needs it; every pixel the LVS reads
+    /// is the one the whole frame's render gives it, so the outputs are the same bit for bit.
+    /// With `skip_blind_acquisitions` no acquisition runs while the marker is out of view.
     fn observe(&mut self) {
-        self.camera.render(&self.world, &mut self.frame);
+        let (w, h) = self.frame.dimensions();
+        let partial = self.params.partial_frames && self.camera.renders_regions();
+        // With nothing to track, the LVS reads no pixel before the acquisition.
+        match self.lvs.region_to_process(w, h) {
+            _ if !partial => self.camera.render(&self.world, &mut self.frame),
+            Some(region) => self
+                .camera
+                .render_region(&self.world, &mut self.frame, region),
+            None => {}
+        }
+        self.frame_complete = !partial;
         self.lvs_output = self.lvs.process(&self.frame);
-        self.lvs.acquire(&self.frame);
+        let blind = self.params.skip_blind_acquisitions && !self.marker_in_view();
+        if self.lvs.acquisition_due() && !blind {
+            self.complete_frame();
+            self.lvs.acquire(&self.frame);
+        }
         let vehicle = self.vehicle();
         self.observer
             .observe(&self.lvs_output, &vehicle, &mut self.obs);
@@ -425,6 +468,51 @@ impl LandingEnv {
             velocity_ned_m_s: estimate.velocity_ned_m_s,
             range_m: self.world.rangefinder_m(),
         }
+    }
+
+    /// What only the simulator knows, for a privileged critic (never the actor): the marker's
+    /// true position relative to the UAV, NED, m, and the UGV's true velocity relative to the
+    /// UAV's, NED, m/s.
+    pub fn privileged(&self) -> [f32; PRIVILEGED_LEN] {
+        let world = &self.world;
+        let offset = world.marker_position_ned_m() - world.uav().position_ned_m;
+        let relative = world.ugv().velocity_ned_m_s() - world.uav().velocity_ned_m_s;
+        [
+            offset.x, offset.y, offset.z, relative.x, relative.y, relative.z,
+        ]
+        .map(|v| v as f32)
+    }
+
+    /// Whether any part of the marker can be in the camera's view: the bounding box of its
+    /// projected corners meets the image (also when a corner is behind the camera).
+    fn marker_in_view(&self) -> bool {
+        let scene = Scene::of(&self.world);
+        let (ugv, up) = (self.world.ugv(), self.world.ugv_params());
+        let half = 0.5 * lvs::marker::MARKER_SIDE_M;
+        let mut lo = [f64::INFINITY; 2];
+        let mut hi = [f64::NEG_INFINITY; 2];
+        for (df, dr) in [(-half, -half), (-half, half), (half, -half), (half, half)] {
+            let corner = ugv.point_ned_m(
+                up.marker_forward_m + df,
+                up.marker_right_m + dr,
+                -up.plate_height_m,
+            );
+            let Some((u, v)) = self.camera.project(&scene, &corner) else {
+                return true;
+            };
+            lo = [lo[0].min(u), lo[1].min(v)];
+            hi = [hi[0].max(u), hi[1].max(v)];
+        }
+        let (w, h) = (
+            f64::from(self.params.camera.width_px),
+            f64::from(self.params.camera.height_px),
+        );
+        hi[0] >= 0.0 && lo[0] <= w && hi[1] >= 0.0 && lo[1] <= h
+    }
+
+    /// The true distance between the UAV and the marker, m.
+    fn marker_distance_m(&self) -> f64 {
+        (self.world.marker_position_ned_m() - self.world.uav().position_ned_m).norm()
     }
 
     /// One control period with action in [-1,1]^3 (tanh output), velocity setpoint through
@@ -444,15 +532,16 @@ impl LandingEnv {
             Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])),
             f64::NAN,
         );
+        let distance_before_m = self.marker_distance_m();
         self.world.step(&setpoint, true, self.params.control_dt_s());
         self.end = self.world.episode_end();
         self.observe();
+        let reward = &self.params.reward;
+        let progress_m = (distance_before_m - self.marker_distance_m()) as f32;
         Step {
             obs: self.obs.clone(),
-            reward: self
-                .params
-                .reward
-                .reward(&self.lvs_output, self.end.as_ref()),
+            reward: reward.reward(&self.lvs_output, self.end.as_ref())
+                + reward.progress_per_m * progress_m,
             done: self.end.is_some(),
             end: self.end,
         }
@@ -468,9 +557,18 @@ impl LandingEnv {
         &self.lvs_output
     }
 
-    /// The last rendered frame.
-    pub fn frame(&self) -> &GrayImage {
+    /// The last frame, whole (rendered now where `partial_frames` left it partial).
+    pub fn frame(&mut self) -> &GrayImage {
+        self.complete_frame();
         &self.frame
+    }
+
+    /// Renders the rest of a partially rendered frame.
+    fn complete_frame(&mut self) {
+        if !self.frame_complete {
+            self.camera.render(&self.world, &mut self.frame);
+            self.frame_complete = true;
+        }
     }
 }
 
@@ -691,6 +789,86 @@ mod tests {
         env.reset(&spec("a", 9), 9);
         run(&mut env, |_| [0.0, 0.0, 1.0]);
         assert_eq!(env.reset(&spec("b", 5), 5), a.0);
+    }
+
+    #[test]
+    fn partial_frames_and_skipped_blind_acquisitions_give_the_observations_of_whole_frames() {
+        // A chase that swerves away every few seconds, so that the marker leaves the view and
+        // is acquired again: tracking frames, lost frames and acquisitions all occur.
+        let swerving = |env: &LandingEnv| {
+            let [n, e, d] = chase_action(env);
+            let t_s = env.world().t_s();
+            if t_s % 8.0 > 5.0 {
+                [1.0, -1.0, -0.3]
+            } else {
+                [n, e, d]
+            }
+        };
+        let record = |lazy: bool, scenario: &str, seed: u64| {
+            let mut env = LandingEnv::new(EnvParams {
+                layout: ObservationLayout::Lvs9Track,
+                partial_frames: lazy,
+                skip_blind_acquisitions: lazy,
+                ..EnvParams::default()
+            })
+            .expect("valid");
+            let first = env.reset(&spec(scenario, seed), seed);
+            let mut steps = Vec::new();
+            let mut found = Vec::new();
+            let mut blind = 0;
+            loop {
+                let step = env.step(swerving(&env));
+                found.push(env.lvs_output().detection.is_some());
+                blind += usize::from(!env.marker_in_view());
+                let done = step.done;
+                steps.push(step);
+                if done || steps.len() >= 400 {
+                    break;
+                }
+            }
+            (first, steps, found, blind)
+        };
+        let (mut reacquired, mut blind) = (0, 0);
+        for (scenario, seed) in [("a", 11), ("b", 12), ("frontier", 13)] {
+            let whole = record(false, scenario, seed);
+            let partial = record(true, scenario, seed);
+            assert_eq!(partial.0, whole.0, "{scenario} {seed}: first observation");
+            assert_eq!(partial.1.len(), whole.1.len(), "{scenario} {seed}: steps");
+            // As text: bit for bit, and a timeout's NaN landing distance equals itself.
+            for (k, (p, w)) in partial.1.iter().zip(&whole.1).enumerate() {
+                assert_eq!(
+                    format!("{p:?}"),
+                    format!("{w:?}"),
+                    "{scenario} {seed}: step {k}"
+                );
+            }
+            let found = &whole.2;
+            assert!(found.iter().filter(|&&f| f).count() > 20, "tracked frames");
+            reacquired += found.windows(2).filter(|w| !w[0] && w[1]).count();
+            blind += whole.3;
+        }
+        assert!(reacquired >= 2, "acquisitions after a loss: {reacquired}");
+        assert!(blind >= 10, "frames without the marker in view: {blind}");
+    }
+
+    #[test]
+    fn a_partial_frame_is_completed_on_request() {
+        let mut partial = env(ObservationLayout::Lvs9);
+        let mut whole = LandingEnv::new(EnvParams {
+            partial_frames: false,
+            skip_blind_acquisitions: false,
+            ..EnvParams::default()
+        })
+        .expect("valid");
+        for env in [&mut partial, &mut whole] {
+            env.reset(&spec("a", 3), 3);
+            for _ in 0..5 {
+                let action = chase_action(env);
+                env.step(action);
+            }
+        }
+        assert!(partial.lvs_output().detection.is_some(), "tracking");
+        assert_eq!(partial.frame(), whole.frame());
     }
 
     #[test]

@@ -2,7 +2,8 @@
 //! update schedule shared by both (the paper's "10 iterations of 5 updates each time the UAV
 //! lands", mini-batches from the replay buffer), and `Learner`, an enum over TD3 and SAC.
 
-use crate::replay::ReplayBuffer;
+use crate::normalize::ObsNormalizer;
+use crate::replay::{Batch, ReplayBuffer};
 use crate::sac::{Sac, SacConfig};
 use crate::td3::{Td3, Td3Config};
 use candle_core::Device;
@@ -56,6 +57,23 @@ pub struct Schedule {
     /// policy's (paper: none given; 0).
     #[arg(long, default_value_t = 0)]
     pub random_steps: usize,
+    /// Asymmetric actor-critic (Pinto et al. 2018): the replay buffer also stores the
+    /// simulator's true relative state (`LandingEnv::privileged`) and the critics see it beside
+    /// the observation; the actor, and so the exported policy, sees the observation only
+    /// (paper: no).
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    pub privileged_critic: bool,
+    /// Normalise the observations by their running mean and standard deviation (`normalize`
+    /// module; folded into the exported actor's first layer) (paper: no).
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    pub normalize_observations: bool,
+    /// Environments flying episodes side by side, stepped as one batch (`VecEnv`); each
+    /// episode's updates follow its end (paper: one env).
+    #[arg(long, default_value_t = 1)]
+    pub envs: usize,
+    /// Threads stepping them (the results do not depend on it; default 1).
+    #[arg(long, default_value_t = 1)]
+    pub env_threads: usize,
 }
 
 impl Default for Schedule {
@@ -67,6 +85,10 @@ impl Default for Schedule {
             updates_per_iteration: 5,
             updates_per_step: 0.0,
             random_steps: 0,
+            privileged_critic: false,
+            normalize_observations: false,
+            envs: 1,
+            env_threads: 1,
         }
     }
 }
@@ -90,41 +112,92 @@ pub struct BurstLosses {
     pub actor: f32,
 }
 
-/// A TD3 or SAC learner, behind the few calls the training loop makes.
-pub enum Learner {
-    /// TD3.
+/// The algorithm's learner.
+enum Algorithm {
     Td3(Td3),
-    /// SAC.
     Sac(Sac),
 }
 
+/// A TD3 or SAC learner, behind the few calls the training loop makes, with the observation
+/// normalisation when it has one (`normalize` module docs).
+pub struct Learner {
+    algorithm: Algorithm,
+    normalizer: Option<ObsNormalizer>,
+}
+
 impl Learner {
-    /// A TD3 learner.
+    /// A TD3 learner whose actor sees `n_obs` values and critics `n_critic_obs`.
     pub fn td3(
         config: Td3Config,
         n_obs: usize,
+        n_critic_obs: usize,
         n_act: usize,
         seed: u64,
     ) -> candle_core::Result<Self> {
-        Ok(Self::Td3(Td3::new(config, n_obs, n_act, seed)?))
+        Ok(Self {
+            algorithm: Algorithm::Td3(Td3::new(config, n_obs, n_critic_obs, n_act, seed)?),
+            normalizer: None,
+        })
     }
 
-    /// A SAC learner.
+    /// A SAC learner whose actor sees `n_obs` values and critics `n_critic_obs`.
     pub fn sac(
         config: SacConfig,
         n_obs: usize,
+        n_critic_obs: usize,
         n_act: usize,
         seed: u64,
     ) -> candle_core::Result<Self> {
-        Ok(Self::Sac(Sac::new(config, n_obs, n_act, seed)?))
+        Ok(Self {
+            algorithm: Algorithm::Sac(Sac::new(config, n_obs, n_critic_obs, n_act, seed)?),
+            normalizer: None,
+        })
+    }
+
+    /// The learner with its observations normalised, over `n_critic_obs` values (the actor's
+    /// are the leading ones).
+    pub fn normalizing(self, n_critic_obs: usize) -> Self {
+        Self {
+            normalizer: Some(ObsNormalizer::new(n_critic_obs)),
+            ..self
+        }
+    }
+
+    /// Adds an observation (the critic's) to the normalisation's statistics, if it has one.
+    pub fn observe(&mut self, critic_obs: &[f32]) {
+        if let Some(n) = &mut self.normalizer {
+            n.update(critic_obs);
+        }
     }
 
     /// The action in [-1, 1]^n for one observation; exploring (noise, sampling) or not.
     pub fn act(&mut self, obs: &[f32], explore: bool) -> candle_core::Result<Vec<f32>> {
-        match self {
-            Learner::Td3(l) => l.act(obs, explore),
-            Learner::Sac(l) => l.act(obs, explore),
+        let normalized;
+        let obs = match &self.normalizer {
+            Some(n) => {
+                normalized = n.apply(obs);
+                &normalized
+            }
+            None => obs,
+        };
+        match &mut self.algorithm {
+            Algorithm::Td3(l) => l.act(obs, explore),
+            Algorithm::Sac(l) => l.act(obs, explore),
         }
+    }
+
+    /// `batch` as the networks see it: normalised if the learner normalises.
+    fn prepare(&self, batch: Batch) -> candle_core::Result<Batch> {
+        let Some(n) = &self.normalizer else {
+            return Ok(batch);
+        };
+        Ok(Batch {
+            obs: n.apply_tensor(&batch.obs)?,
+            next_obs: n.apply_tensor(&batch.next_obs)?,
+            critic_obs: n.apply_tensor(&batch.critic_obs)?,
+            next_critic_obs: n.apply_tensor(&batch.next_critic_obs)?,
+            ..batch
+        })
     }
 
     /// `updates` updates on mini-batches of `batch_size` drawn from `replay` with `rng`. With
@@ -144,22 +217,24 @@ impl Learner {
             let Some(batch) = replay.sample(batch_size, rng, &device)? else {
                 break;
             };
+            let batch = self.prepare(batch)?;
             let demos = match bc {
-                Some((demos, alpha)) => demos
-                    .sample(batch_size, rng, &device)?
-                    .map(|batch| (batch, alpha)),
+                Some((demos, alpha)) => match demos.sample(batch_size, rng, &device)? {
+                    Some(batch) => Some((self.prepare(batch)?, alpha)),
+                    None => None,
+                },
                 None => None,
             };
-            let (c, a) = match self {
-                Learner::Td3(l) => {
+            let (c, a) = match &mut self.algorithm {
+                Algorithm::Td3(l) => {
                     let losses = l.update(&batch, demos.as_ref().map(|(b, a)| (b, *a)))?;
                     (losses.critic, losses.actor)
                 }
-                Learner::Sac(l) if demos.is_none() => {
+                Algorithm::Sac(l) if demos.is_none() => {
                     let losses = l.update(&batch)?;
                     (losses.critic, losses.actor)
                 }
-                Learner::Sac(_) => {
+                Algorithm::Sac(_) => {
                     candle_core::bail!("learning from demonstrations is implemented for TD3 only")
                 }
             };
@@ -184,15 +259,18 @@ impl Learner {
         })
     }
 
-    /// The deployed policy's layers in order; ReLU between them and tanh after the last.
+    /// The deployed policy's layers in order; ReLU between them and tanh after the last. They
+    /// take normalised observations when the learner normalises ([`Learner::policy_mlp`]
+    /// folds that in).
     pub fn policy_layers(&self) -> Vec<&Linear> {
-        match self {
-            Learner::Td3(l) => l.actor().layers().iter().collect(),
-            Learner::Sac(l) => l.deployed_layers(),
+        match &self.algorithm {
+            Algorithm::Td3(l) => l.actor().layers().iter().collect(),
+            Algorithm::Sac(l) => l.deployed_layers(),
         }
     }
 
-    /// The deployed policy as an exportable network: ReLU hidden layers, tanh output.
+    /// The deployed policy as an exportable network on raw observations: ReLU hidden layers,
+    /// tanh output, the normalisation folded into the first layer.
     pub fn policy_mlp(&self) -> Result<crate::onnx::Mlp, crate::onnx::ExportError> {
         use crate::onnx::{Activation, Dense};
         let layers = self.policy_layers();
@@ -211,14 +289,18 @@ impl Learner {
                 )
             })
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(crate::onnx::Mlp { layers })
+        let mut mlp = crate::onnx::Mlp { layers };
+        if let (Some(n), Some(first)) = (&self.normalizer, mlp.layers.first_mut()) {
+            n.fold_into(first);
+        }
+        Ok(mlp)
     }
 
     /// Every parameter, for a checkpoint.
     pub fn varmap(&self) -> &VarMap {
-        match self {
-            Learner::Td3(l) => l.varmap(),
-            Learner::Sac(l) => l.varmap(),
+        match &self.algorithm {
+            Algorithm::Td3(l) => l.varmap(),
+            Algorithm::Sac(l) => l.varmap(),
         }
     }
 }
@@ -283,7 +365,7 @@ mod tests {
             hidden: vec![32, 32],
             ..Td3Config::default()
         };
-        Learner::td3(config, 1, 1, 3).unwrap()
+        Learner::td3(config, 1, 1, 1, 3).unwrap()
     }
 
     fn sac() -> Learner {
@@ -293,7 +375,7 @@ mod tests {
             initial_alpha: 0.1,
             ..SacConfig::default()
         };
-        Learner::sac(config, 1, 1, 3).unwrap()
+        Learner::sac(config, 1, 1, 1, 3).unwrap()
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! Training of the landing policy (TD3, SAC, Land-ACL) on the in-process simulator, and its
-//! evaluation: issue 4.
+//! evaluation.
 //!
-//! - [`env`]: the RL environment over the `sitl` world, its camera and the `lvs` pipeline.
+//! - [`env`]: the RL environment over the `sitl` world, its camera and the `lvs` pipeline;
+//!   [`vec_env`]: N of them stepped as one batch over several threads.
 //! - [`baseline`]: the classical PID controller on the marker's image position.
 //! - [`evaluate`]: seeded trials and the paper's Tables 3 and 4; [`plots`]: its figures.
 //! - [`onnx`]: the actor's ONNX export.
@@ -15,6 +16,7 @@ pub mod evaluate;
 pub mod land_acl;
 pub mod learner;
 pub mod nets;
+pub mod normalize;
 pub mod onnx;
 pub mod plots;
 pub mod replay;
@@ -22,3 +24,4 @@ pub mod report;
 pub mod run;
 pub mod sac;
 pub mod td3;
+pub mod vec_env;

@@ -1,6 +1,10 @@
 //! The replay buffer B of TD3 and SAC: a fixed-capacity ring of transitions (s, a, r, s', done),
 //! the oldest overwritten first, sampled uniformly with the learner's seeded RNG into candle
 //! tensors.
+//!
+//! For an asymmetric actor-critic (Pinto et al. 2018) a stored observation is the critic's: the
+//! actor's observation followed by privileged values only the simulator knows; a batch hands
+//! the actor its leading `n_actor_obs` columns and the critics all of them.
 
 use candle_core::{Device, Tensor};
 use rand::Rng;
@@ -10,7 +14,10 @@ use rand_chacha::ChaCha8Rng;
 #[derive(Debug, Clone)]
 pub struct ReplayBuffer {
     capacity: usize,
+    /// Width of a stored (critic) observation.
     n_obs: usize,
+    /// Its leading columns the actor sees.
+    n_actor_obs: usize,
     n_act: usize,
     obs: Vec<f32>,
     act: Vec<f32>,
@@ -22,24 +29,36 @@ pub struct ReplayBuffer {
     len: usize,
 }
 
-/// A sampled mini-batch: `obs` [N, n_obs], `act` [N, n_act], `reward` [N, 1], `next_obs`
-/// [N, n_obs], `done` [N, 1] (1.0 where s' is terminal, so no bootstrap from it).
+/// A sampled mini-batch: the actor's `obs` and `next_obs` [N, n_actor_obs], the critics'
+/// `critic_obs` and `next_critic_obs` [N, n_obs] (the same tensors without privileged values),
+/// `act` [N, n_act], `reward` [N, 1], `done` [N, 1] (1.0 where s' is terminal, so no bootstrap
+/// from it).
 #[derive(Debug, Clone)]
 pub struct Batch {
     pub obs: Tensor,
+    pub next_obs: Tensor,
+    pub critic_obs: Tensor,
+    pub next_critic_obs: Tensor,
     pub act: Tensor,
     pub reward: Tensor,
-    pub next_obs: Tensor,
     pub done: Tensor,
 }
 
 impl ReplayBuffer {
-    /// An empty buffer for `capacity` transitions (> 0).
+    /// An empty buffer for `capacity` transitions (> 0) whose actor and critics see the same
+    /// `n_obs` values.
     pub fn new(capacity: usize, n_obs: usize, n_act: usize) -> Self {
+        Self::asymmetric(capacity, n_obs, n_obs, n_act)
+    }
+
+    /// An empty buffer whose stored observations have `n_obs` values of which the actor sees
+    /// the first `n_actor_obs` (<= n_obs).
+    pub fn asymmetric(capacity: usize, n_actor_obs: usize, n_obs: usize, n_act: usize) -> Self {
         let capacity = capacity.max(1);
         Self {
             capacity,
             n_obs,
+            n_actor_obs: n_actor_obs.min(n_obs),
             n_act,
             obs: vec![0.0; capacity * n_obs],
             act: vec![0.0; capacity * n_act],
@@ -66,7 +85,13 @@ impl ReplayBuffer {
         self.capacity
     }
 
-    /// Stores one transition, overwriting the oldest when full. `done` marks a terminal s'
+    /// Width of the actor's part of an observation.
+    pub fn n_actor_obs(&self) -> usize {
+        self.n_actor_obs
+    }
+
+    /// Stores one transition, overwriting the oldest when full; `obs` and `next_obs` are the
+    /// critic's (all `n_obs` values). `done` marks a terminal s'
     /// (success, crash): a time limit is not terminal for the value target, and the caller says so.
     ///
     /// # Panics
@@ -109,11 +134,22 @@ impl ReplayBuffer {
             reward.push(self.reward[i]);
             done.push(self.done[i]);
         }
+        let critic_obs = Tensor::from_vec(obs, (batch_size, no), device)?;
+        let next_critic_obs = Tensor::from_vec(next_obs, (batch_size, no), device)?;
+        let actor_part = |t: &Tensor| -> candle_core::Result<Tensor> {
+            if self.n_actor_obs == no {
+                Ok(t.clone())
+            } else {
+                t.narrow(1, 0, self.n_actor_obs)?.contiguous()
+            }
+        };
         Ok(Some(Batch {
-            obs: Tensor::from_vec(obs, (batch_size, no), device)?,
+            obs: actor_part(&critic_obs)?,
+            next_obs: actor_part(&next_critic_obs)?,
+            critic_obs,
+            next_critic_obs,
             act: Tensor::from_vec(act, (batch_size, na), device)?,
             reward: Tensor::from_vec(reward, (batch_size, 1), device)?,
-            next_obs: Tensor::from_vec(next_obs, (batch_size, no), device)?,
             done: Tensor::from_vec(done, (batch_size, 1), device)?,
         }))
     }
@@ -156,5 +192,33 @@ mod tests {
         }
         assert_eq!(draw(7).0, r);
         assert_ne!(draw(8).0, r);
+    }
+
+    #[test]
+    fn an_asymmetric_batch_gives_the_actor_its_leading_columns_and_the_critics_all() {
+        let mut buffer = ReplayBuffer::asymmetric(8, 2, 3, 1);
+        for k in 0..4 {
+            let x = k as f32;
+            buffer.push(
+                &[x, x + 0.5, -x],
+                &[x],
+                x,
+                &[x + 1.0, x + 1.5, -x - 1.0],
+                false,
+            );
+        }
+        let batch = buffer
+            .sample(16, &mut ChaCha8Rng::seed_from_u64(1), &Device::Cpu)
+            .unwrap()
+            .unwrap();
+        let actor: Vec<Vec<f32>> = batch.obs.to_vec2().unwrap();
+        let critic: Vec<Vec<f32>> = batch.critic_obs.to_vec2().unwrap();
+        let next_actor: Vec<Vec<f32>> = batch.next_obs.to_vec2().unwrap();
+        let r: Vec<f32> = batch.reward.flatten_all().unwrap().to_vec1().unwrap();
+        for (((a, c), n), x) in actor.iter().zip(&critic).zip(&next_actor).zip(&r) {
+            assert_eq!(a, &vec![*x, x + 0.5]);
+            assert_eq!(c, &vec![*x, x + 0.5, -x]);
+            assert_eq!(n, &vec![x + 1.0, x + 1.5]);
+        }
     }
 }

@@ -17,18 +17,19 @@
 //! > 0 every later actor update is TD3+BC's (Fujimoto & Gu 2021) on a demonstration batch.
 
 use crate::baseline::PidParams;
-use crate::env::{EnvError, EnvParams, LandingEnv};
+use crate::env::{EnvError, EnvParams, LandingEnv, RewardParams, PRIVILEGED_LEN};
 use crate::evaluate::{PidPilot, Pilot};
-use crate::land_acl::{LandAcl, LandAclConfig, Task, TaskType};
+use crate::land_acl::{LandAcl, LandAclConfig, Proposal, Task, TaskType};
 use crate::learner::{Algo, Learner, Schedule};
 use crate::replay::ReplayBuffer;
 use crate::sac::SacConfig;
 use crate::td3::Td3Config;
+use crate::vec_env::VecEnv;
 use lvs::layout::ObservationLayout;
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use sitl::world::{EndReason, Outcome};
+use sitl::world::{EndReason, EpisodeEnd, Outcome};
 
 /// Where the training tasks come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -51,8 +52,9 @@ impl Curriculum {
     }
 }
 
-/// Names of the presets: `paper` (section 4) and `fast` (ours, measured in the README).
-pub const PRESETS: [&str; 2] = ["paper", "fast"];
+/// Names of the presets: `paper` (section 4), `scratch` (ours: learns from scratch, no
+/// teacher) and `fast` (ours: learns from the PID baseline's demonstrations).
+pub const PRESETS: [&str; 3] = ["paper", "scratch", "fast"];
 
 /// Learning from demonstrations flown by the PID baseline (module docs). `Default`: none (the
 /// paper learns from scratch).
@@ -131,7 +133,7 @@ pub struct TrainConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
     /// A preset name not in `PRESETS`.
-    #[error("unknown preset `{0}` (known: paper, fast)")]
+    #[error("unknown preset `{0}` (known: paper, scratch, fast)")]
     UnknownPreset(String),
     /// The environment refused its parameters.
     #[error("environment: {0}")]
@@ -163,6 +165,49 @@ impl TrainConfig {
         };
         match name {
             "paper" => Ok(paper),
+            // From scratch, no teacher: the observation the companion builds from the LVS and
+            // PX4's telemetry (normalised), eqs. 5-6 plus a progress reward, a privileged
+            // critic, 20 s training episodes, and the usual off-policy schedule (one update per
+            // env step on batches of 128 after a random warm-up) instead of the paper's 50
+            // updates per episode on batches of 16. docs/training.md has why, measured.
+            "scratch" => Ok(Self {
+                schedule: Schedule {
+                    batch_size: 128,
+                    replay_capacity: 200_000,
+                    iterations_per_episode: 0,
+                    updates_per_step: 1.0,
+                    random_steps: 2_000,
+                    privileged_critic: true,
+                    normalize_observations: true,
+                    envs: 2,
+                    env_threads: 2,
+                    ..Schedule::default()
+                },
+                td3: Td3Config {
+                    actor_lr: 3e-4,
+                    critic_lr: 3e-4,
+                    hidden: vec![64, 64],
+                    exploration_noise: 0.2,
+                    ..Td3Config::default()
+                },
+                sac: SacConfig {
+                    actor_lr: 3e-4,
+                    critic_lr: 3e-4,
+                    hidden: vec![64, 64],
+                    ..SacConfig::default()
+                },
+                env: EnvParams {
+                    layout: ObservationLayout::Lvs9AltVel,
+                    // A landing takes under 10 s; 30 s spends most steps on lost flights.
+                    max_episode_s: 20.0,
+                    reward: RewardParams {
+                        progress_per_m: 10.0,
+                        ..RewardParams::default()
+                    },
+                    ..EnvParams::default()
+                },
+                ..paper
+            }),
             "fast" => Ok(Self {
                 schedule: Schedule {
                     batch_size: 128,
@@ -219,6 +264,9 @@ impl TrainConfig {
         }
         if self.schedule.batch_size == 0 || self.schedule.replay_capacity == 0 {
             return bad("batch_size and replay_capacity must be > 0");
+        }
+        if self.schedule.envs == 0 || self.schedule.env_threads == 0 {
+            return bad("envs and env_threads must be > 0");
         }
         let hidden = match self.algo {
             Algo::Td3 => &self.td3.hidden,
@@ -312,12 +360,17 @@ pub struct EpisodeRecord {
     pub task_type_after: TaskType,
 }
 
-/// The end of one flown episode.
-struct Flight {
+/// An episode in flight in one of the trial's envs.
+struct Slot {
+    phase: Phase,
+    task_type: TaskType,
+    task: Task,
+    /// DD's success probability for it (NaN without a curriculum).
+    probability: f32,
+    draws: usize,
+    obs: Vec<f32>,
+    critic_obs: Vec<f32>,
     episode_return: f32,
-    success: bool,
-    reason: EndReason,
-    landing_distance_m: f64,
     steps: usize,
 }
 
@@ -334,11 +387,15 @@ fn stream(seed: u64, id: u64) -> ChaCha8Rng {
     rng
 }
 
-/// One trial's running state.
+/// One trial's running state. Its `envs` fly one episode each at a time: a slot that ends
+/// starts the next episode (a capability test's, else a training episode's) at once; while a
+/// test is under way no training episode starts. With one env this is the paper's loop:
+/// an episode, its updates, every `test_every` episodes a test.
 pub struct Trial {
     config: TrainConfig,
     index: usize,
-    env: LandingEnv,
+    envs: VecEnv,
+    slots: Vec<Option<Slot>>,
     learner: Learner,
     replay: ReplayBuffer,
     acl: Option<LandAcl>,
@@ -348,11 +405,16 @@ pub struct Trial {
     warmup_rng: ChaCha8Rng,
     /// The successful demonstrations and the relabelled states (empty without them).
     demos: ReplayBuffer,
-    /// The PID baseline: the demonstrator and the relabeller.
-    pid: PidPilot,
+    /// The PID baseline of each env: the demonstrator and the relabeller.
+    pids: Vec<PidPilot>,
     demos_flown: bool,
     steps_done: usize,
+    /// Training episodes started and ended.
+    episodes_started: usize,
     episodes_done: usize,
+    /// Test episodes of the current capability test still to start, and those ended.
+    tests_to_start: usize,
+    test_records: Vec<EpisodeRecord>,
 }
 
 impl Trial {
@@ -360,12 +422,22 @@ impl Trial {
     pub fn new(config: &TrainConfig, index: usize) -> Result<Self, RunError> {
         config.validate()?;
         let seed = config.seed.wrapping_add(index as u64);
-        let env = LandingEnv::new(config.env.clone())?;
-        let n_obs = env.n_obs();
-        let learner = match config.algo {
-            Algo::Td3 => Learner::td3(config.td3.clone(), n_obs, 3, seed)?,
-            Algo::Sac => Learner::sac(config.sac.clone(), n_obs, 3, seed)?,
+        let schedule = &config.schedule;
+        let envs = VecEnv::new(&config.env, schedule.envs, schedule.env_threads)?;
+        let n_obs = envs.env(0).n_obs();
+        let n_critic_obs = n_obs
+            + if schedule.privileged_critic {
+                PRIVILEGED_LEN
+            } else {
+                0
+            };
+        let mut learner = match config.algo {
+            Algo::Td3 => Learner::td3(config.td3.clone(), n_obs, n_critic_obs, 3, seed)?,
+            Algo::Sac => Learner::sac(config.sac.clone(), n_obs, n_critic_obs, 3, seed)?,
         };
+        if schedule.normalize_observations {
+            learner = learner.normalizing(n_critic_obs);
+        }
         let acl = match config.curriculum {
             Curriculum::LandAcl => Some(LandAcl::new(
                 config.land_acl.clone(),
@@ -373,28 +445,37 @@ impl Trial {
             )?),
             Curriculum::None => None,
         };
+        let buffer = || ReplayBuffer::asymmetric(schedule.replay_capacity, n_obs, n_critic_obs, 3);
         Ok(Self {
             config: config.clone(),
             index,
-            env,
+            slots: (0..envs.len()).map(|_| None).collect(),
+            pids: (0..envs.len())
+                .map(|_| PidPilot::new(PidParams::default(), &config.env))
+                .collect(),
+            envs,
             learner,
-            replay: ReplayBuffer::new(config.schedule.replay_capacity, n_obs, 3),
+            replay: buffer(),
             acl,
             replay_rng: stream(seed, STREAM_REPLAY),
             task_rng: stream(seed, STREAM_CURRICULUM_TASKS),
             episode_rng: stream(seed, STREAM_EPISODES),
             warmup_rng: stream(seed, STREAM_WARMUP),
-            demos: ReplayBuffer::new(config.schedule.replay_capacity, n_obs, 3),
-            pid: PidPilot::new(PidParams::default(), &config.env),
+            demos: buffer(),
             demos_flown: false,
             steps_done: 0,
+            episodes_started: 0,
             episodes_done: 0,
+            tests_to_start: 0,
+            test_records: Vec::new(),
         })
     }
 
-    /// Whether every training episode is done.
+    /// Whether every training episode, and the test after the last, is done.
     pub fn finished(&self) -> bool {
         self.episodes_done >= self.config.episodes
+            && self.tests_to_start == 0
+            && self.slots.iter().all(Option::is_none)
     }
 
     /// The learner.
@@ -404,84 +485,88 @@ impl Trial {
 
     /// The environment (its parameters make the policy's contract).
     pub fn env(&self) -> &LandingEnv {
-        &self.env
+        self.envs.env(0)
     }
 
-    /// Flies one episode of `task` with the learner, storing its transitions; explores when
-    /// `explore` (and then, with `relabel`, stores the PID's actions as demonstrations).
-    fn fly(&mut self, task: &Task, explore: bool) -> Result<Flight, RunError> {
+    /// What the critics see of env `i` now: `obs`, then the privileged state with a
+    /// privileged critic.
+    fn critic_obs(&self, i: usize, obs: &[f32]) -> Vec<f32> {
+        let mut critic_obs = obs.to_vec();
+        if self.config.schedule.privileged_critic {
+            critic_obs.extend_from_slice(&self.envs.env(i).privileged());
+        }
+        critic_obs
+    }
+
+    /// Starts an episode of `task` in env `i`.
+    fn start(&mut self, i: usize, phase: Phase, proposal: Proposal) {
         let seed = self.episode_rng.next_u64();
-        self.fly_seeded(task, seed, explore, false)
+        let obs = self.envs.reset(i, &proposal.task.episode(seed), seed);
+        let critic_obs = self.critic_obs(i, &obs);
+        self.learner.observe(&critic_obs);
+        self.pids[i].reset();
+        self.slots[i] = Some(Slot {
+            phase,
+            task_type: proposal.task_type,
+            task: proposal.task,
+            probability: proposal.probability,
+            draws: proposal.draws,
+            obs,
+            critic_obs,
+            episode_return: 0.0,
+            steps: 0,
+        });
     }
 
-    /// Flies `task` with world seed `seed`, by the learner or (`pid_flies`) by the PID
-    /// baseline, storing every transition in the replay buffer, a successful PID flight's in
-    /// `demos`, and when relabelling the PID's action for every state the learner visits.
-    fn fly_seeded(
-        &mut self,
-        task: &Task,
-        seed: u64,
-        explore: bool,
-        pid_flies: bool,
-    ) -> Result<Flight, RunError> {
-        let mut obs = self.env.reset(&task.episode(seed), seed);
-        let relabel = explore && !pid_flies && self.config.demos.relabel;
-        self.pid.reset();
-        let mut flown = Vec::new();
-        let (mut episode_return, mut steps) = (0f32, 0usize);
-        // The episode can end in the take-off, before any control step.
-        let mut end = self.env.world().episode_end();
-        while end.is_none() {
-            let pid_action = if pid_flies || relabel {
-                Some(self.pid.act(&self.env, &obs).map_err(RunError::Invalid)?)
-            } else {
-                None
-            };
-            let action: Vec<f32> = if let (true, Some(a)) = (pid_flies, pid_action) {
-                a.to_vec()
-            } else if explore && self.steps_done < self.config.schedule.random_steps {
-                (0..3)
-                    .map(|_| self.warmup_rng.random_range(-1.0f32..=1.0))
-                    .collect()
-            } else {
-                self.learner.act(&obs, explore)?
-            };
-            let step = self.env.step([action[0], action[1], action[2]]);
-            // A timeout is no terminal state: the value target still bootstraps from it.
-            let terminal = step.end.is_some_and(|e| e.reason != EndReason::Timeout);
-            self.replay
-                .push(&obs, &action, step.reward, &step.obs, terminal);
-            if pid_flies {
-                flown.push((obs.clone(), action, step.reward, step.obs.clone(), terminal));
-            } else if let Some(label) = pid_action {
-                self.demos
-                    .push(&obs, &label, step.reward, &step.obs, terminal);
+    /// Starts the next episode in every idle env: a test's while one is due, else a training
+    /// episode's while episodes are left and no test is under way.
+    fn start_episodes(&mut self) -> Result<(), RunError> {
+        for i in 0..self.slots.len() {
+            if self.slots[i].is_some() {
+                continue;
             }
-            episode_return += step.reward;
-            steps += 1;
-            if explore {
-                self.steps_done += 1;
-            }
-            obs = step.obs;
-            end = step.end;
-        }
-        let end = end.ok_or_else(|| RunError::Invalid("episode ended without an end".into()))?;
-        if end.outcome == Outcome::Success {
-            for (obs, action, reward, next_obs, terminal) in &flown {
-                self.demos.push(obs, action, *reward, next_obs, *terminal);
+            if self.tests_to_start > 0 {
+                let acl = self.acl.as_ref().ok_or_else(|| no_curriculum())?;
+                let task = acl.test_task();
+                let proposal = Proposal {
+                    task_type: acl.task_type(),
+                    probability: acl.discriminator().probability(&task)?,
+                    task,
+                    draws: 0,
+                };
+                self.tests_to_start -= 1;
+                self.start(i, Phase::Test, proposal);
+            } else if self.test_records.is_empty()
+                && !self.test_under_way()
+                && self.episodes_started < self.config.episodes
+            {
+                let proposal = match &mut self.acl {
+                    Some(acl) => acl.propose()?,
+                    None => Proposal {
+                        task_type: TaskType::Frontier,
+                        task: TaskType::Frontier.draw(&mut self.task_rng),
+                        probability: f32::NAN,
+                        draws: 0,
+                    },
+                };
+                self.episodes_started += 1;
+                self.start(i, Phase::Train, proposal);
             }
         }
-        Ok(Flight {
-            episode_return,
-            success: end.outcome == Outcome::Success,
-            reason: end.reason,
-            landing_distance_m: end.landing_distance_m,
-            steps,
-        })
+        Ok(())
     }
 
-    /// One training episode, then the updates, then (when due) a capability test; returns
-    /// the training episode's record and those of the test episodes.
+    /// Whether a test episode is in flight.
+    fn test_under_way(&self) -> bool {
+        self.slots
+            .iter()
+            .flatten()
+            .any(|slot| slot.phase == Phase::Test)
+    }
+
+    /// Steps every env in flight until at least one episode ends; the records of those that
+    /// ended (a training episode's after its updates; a test's once the whole test is done).
+    /// The first call also flies the demonstrations, if any. Empty once finished.
     pub fn next_episode(&mut self) -> Result<Vec<EpisodeRecord>, RunError> {
         let mut records = if self.demos_flown {
             Vec::new()
@@ -489,20 +574,132 @@ impl Trial {
             self.demos_flown = true;
             self.learn_from_demonstrations()?
         };
-        let (task_type, task, probability, draws) = match &mut self.acl {
-            Some(acl) => {
-                let p = acl.propose()?;
-                (p.task_type, p.task, p.probability, p.draws)
+        loop {
+            self.start_episodes()?;
+            if self.slots.iter().all(Option::is_none) {
+                return Ok(records);
             }
-            None => (
-                TaskType::Frontier,
-                TaskType::Frontier.draw(&mut self.task_rng),
-                f32::NAN,
-                0,
-            ),
+            let relabel = self.config.demos.relabel;
+            let mut actions = Vec::with_capacity(self.slots.len());
+            let mut labels = Vec::with_capacity(self.slots.len());
+            for i in 0..self.slots.len() {
+                let Some(slot) = &self.slots[i] else {
+                    // An idle env's step changes nothing.
+                    actions.push([0.0; 3]);
+                    labels.push(None);
+                    continue;
+                };
+                let explore = slot.phase == Phase::Train;
+                let label = if explore && relabel {
+                    let pid = &mut self.pids[i];
+                    Some(
+                        pid.act(self.envs.env(i), &slot.obs)
+                            .map_err(RunError::Invalid)?,
+                    )
+                } else {
+                    None
+                };
+                let action = if explore && self.steps_done < self.config.schedule.random_steps {
+                    [0; 3].map(|_| self.warmup_rng.random_range(-1.0f32..=1.0))
+                } else {
+                    let a = self.learner.act(&slot.obs, explore)?;
+                    [a[0], a[1], a[2]]
+                };
+                if explore {
+                    self.steps_done += 1;
+                }
+                actions.push(action);
+                labels.push(label);
+            }
+            let steps = self.envs.step(&actions);
+            for (i, (step, (action, label))) in steps
+                .into_iter()
+                .zip(actions.iter().zip(labels))
+                .enumerate()
+            {
+                if self.slots[i].is_none() {
+                    continue;
+                }
+                let next_critic_obs = self.critic_obs(i, &step.obs);
+                self.learner.observe(&next_critic_obs);
+                let Some(slot) = self.slots[i].as_mut() else {
+                    continue;
+                };
+                // A timeout is no terminal state: the value target still bootstraps from it.
+                let terminal = step.end.is_some_and(|e| e.reason != EndReason::Timeout);
+                self.replay.push(
+                    &slot.critic_obs,
+                    action,
+                    step.reward,
+                    &next_critic_obs,
+                    terminal,
+                );
+                if let Some(label) = label {
+                    self.demos.push(
+                        &slot.critic_obs,
+                        &label,
+                        step.reward,
+                        &next_critic_obs,
+                        terminal,
+                    );
+                }
+                slot.episode_return += step.reward;
+                slot.steps += 1;
+                slot.obs = step.obs;
+                slot.critic_obs = next_critic_obs;
+                if let Some(end) = step.end {
+                    records.extend(self.finish(i, &end)?);
+                }
+            }
+            if !records.is_empty() {
+                return Ok(records);
+            }
+        }
+    }
+
+    /// The end of env `i`'s episode: a training episode's updates and record, or a test
+    /// episode's outcome (and the test's records once its last episode ended).
+    fn finish(&mut self, i: usize, end: &EpisodeEnd) -> Result<Vec<EpisodeRecord>, RunError> {
+        let slot = self.slots[i]
+            .take()
+            .ok_or_else(|| RunError::Invalid("an episode ended in an idle env".into()))?;
+        let success = end.outcome == Outcome::Success;
+        let mut record = EpisodeRecord {
+            trial: self.index,
+            episode: self.episodes_done,
+            phase: slot.phase,
+            task_type: slot.task_type,
+            task: slot.task,
+            probability: slot.probability,
+            draws: slot.draws,
+            episode_return: slot.episode_return,
+            success,
+            reason: end.reason,
+            landing_distance_m: end.landing_distance_m,
+            steps: slot.steps,
+            dd_loss: f32::NAN,
+            critic_loss: f32::NAN,
+            actor_loss: f32::NAN,
+            task_type_after: slot.task_type,
         };
-        let flight = self.fly(&task, true)?;
-        let updates = self.config.schedule.updates_after_episode(flight.steps);
+        if slot.phase == Phase::Test {
+            let acl = self.acl.as_mut().ok_or_else(no_curriculum)?;
+            record.dd_loss = acl.record(&slot.task, success)?;
+            self.test_records.push(record);
+            if self.tests_to_start > 0 || self.test_under_way() {
+                return Ok(Vec::new());
+            }
+            let acl = self.acl.as_mut().ok_or_else(no_curriculum)?;
+            let successes = self.test_records.iter().filter(|r| r.success).count();
+            acl.finish_test(successes);
+            let after = acl.task_type();
+            let mut records = std::mem::take(&mut self.test_records);
+            for r in &mut records {
+                r.task_type_after = after;
+            }
+            return Ok(records);
+        }
+        let updates = self.config.schedule.updates_after_episode(slot.steps);
         let alpha = self.config.demos.bc_alpha;
         let bc = (alpha > 0.0 && !self.demos.is_empty()).then_some((&self.demos, alpha));
         let losses = self.learner.train(
@@ -512,41 +709,26 @@ impl Trial {
             updates,
             &mut self.replay_rng,
         )?;
-        let dd_loss = match &mut self.acl {
-            Some(acl) => acl.record(&task, flight.success)?,
-            None => f32::NAN,
-        };
+        if let Some(acl) = &mut self.acl {
+            record.dd_loss = acl.record(&slot.task, success)?;
+        }
         self.episodes_done += 1;
-        records.push(EpisodeRecord {
-            trial: self.index,
-            episode: self.episodes_done,
-            phase: Phase::Train,
-            task_type,
-            task,
-            probability,
-            draws,
-            episode_return: flight.episode_return,
-            success: flight.success,
-            reason: flight.reason,
-            landing_distance_m: flight.landing_distance_m,
-            steps: flight.steps,
-            dd_loss,
-            critic_loss: losses.critic,
-            actor_loss: losses.actor,
-            task_type_after: task_type,
-        });
-        let test_due = self
+        record.episode = self.episodes_done;
+        record.critic_loss = losses.critic;
+        record.actor_loss = losses.actor;
+        if self
             .acl
             .as_ref()
-            .is_some_and(|acl| acl.test_due(self.episodes_done));
-        if test_due {
-            records.extend(self.capability_test()?);
+            .is_some_and(|acl| acl.test_due(self.episodes_done))
+        {
+            self.tests_to_start = self.config.land_acl.test_episodes;
         }
-        Ok(records)
+        Ok(vec![record])
     }
 
-    /// The demonstrations and the behaviour-cloning warm start (module docs); a record per
-    /// demonstration (phase `demo`, episode 0, the warm start's losses on the last one).
+    /// The demonstrations and the behaviour-cloning warm start (module docs), flown by the
+    /// PID in env 0; a record per demonstration (phase `demo`, episode 0, the warm start's
+    /// losses on the last one).
     fn learn_from_demonstrations(&mut self) -> Result<Vec<EpisodeRecord>, RunError> {
         let n = self.config.demos.demo_episodes;
         if n == 0 {
@@ -557,10 +739,56 @@ impl Trial {
             STREAM_DEMOS,
         );
         let mut records = Vec::with_capacity(n);
+        let task_type_after = self
+            .acl
+            .as_ref()
+            .map_or(TaskType::Frontier, |a| a.task_type());
         for _ in 0..n {
             let task = TaskType::Frontier.draw(&mut rng);
             let seed = rng.next_u64();
-            let flight = self.fly_seeded(&task, seed, false, true)?;
+            let mut obs = self.envs.reset(0, &task.episode(seed), seed);
+            let mut critic_obs = self.critic_obs(0, &obs);
+            self.learner.observe(&critic_obs);
+            self.pids[0].reset();
+            let mut flown = Vec::new();
+            let (mut episode_return, mut steps) = (0f32, 0usize);
+            // The episode can end in the take-off, before any control step.
+            let mut end = self.envs.env(0).world().episode_end();
+            while end.is_none() {
+                let action = self.pids[0]
+                    .act(self.envs.env(0), &obs)
+                    .map_err(RunError::Invalid)?;
+                let step = self.envs.env_mut(0).step(action);
+                let next_critic_obs = self.critic_obs(0, &step.obs);
+                self.learner.observe(&next_critic_obs);
+                let terminal = step.end.is_some_and(|e| e.reason != EndReason::Timeout);
+                self.replay.push(
+                    &critic_obs,
+                    &action,
+                    step.reward,
+                    &next_critic_obs,
+                    terminal,
+                );
+                flown.push((
+                    critic_obs,
+                    action,
+                    step.reward,
+                    next_critic_obs.clone(),
+                    terminal,
+                ));
+                episode_return += step.reward;
+                steps += 1;
+                obs = step.obs;
+                critic_obs = next_critic_obs;
+                end = step.end;
+            }
+            let end =
+                end.ok_or_else(|| RunError::Invalid("episode ended without an end".into()))?;
+            if end.outcome == Outcome::Success {
+                for (obs, action, reward, next_obs, terminal) in &flown {
+                    self.demos.push(obs, action, *reward, next_obs, *terminal);
+                }
+            }
             records.push(EpisodeRecord {
                 trial: self.index,
                 episode: 0,
@@ -569,18 +797,15 @@ impl Trial {
                 task,
                 probability: f32::NAN,
                 draws: 0,
-                episode_return: flight.episode_return,
-                success: flight.success,
-                reason: flight.reason,
-                landing_distance_m: flight.landing_distance_m,
-                steps: flight.steps,
+                episode_return,
+                success: end.outcome == Outcome::Success,
+                reason: end.reason,
+                landing_distance_m: end.landing_distance_m,
+                steps,
                 dd_loss: f32::NAN,
                 critic_loss: f32::NAN,
                 actor_loss: f32::NAN,
-                task_type_after: self
-                    .acl
-                    .as_ref()
-                    .map_or(TaskType::Frontier, |a| a.task_type()),
+                task_type_after,
             });
         }
         let updates = self.config.demos.bc_updates;
@@ -599,49 +824,8 @@ impl Trial {
         }
         Ok(records)
     }
+}
 
-    /// A Land-ACL capability test: `test_episodes` flights at the critical difficulty.
-    fn capability_test(&mut self) -> Result<Vec<EpisodeRecord>, RunError> {
-        let (task_type, task, m) = match &self.acl {
-            Some(acl) => (acl.task_type(), acl.test_task(), acl.config().test_episodes),
-            None => return Ok(Vec::new()),
-        };
-        let mut records = Vec::with_capacity(m);
-        for _ in 0..m {
-            let flight = self.fly(&task, false)?;
-            let acl = self
-                .acl
-                .as_mut()
-                .ok_or_else(|| RunError::Invalid("no curriculum".into()))?;
-            let probability = acl.discriminator().probability(&task)?;
-            let dd_loss = acl.record(&task, flight.success)?;
-            records.push(EpisodeRecord {
-                trial: self.index,
-                episode: self.episodes_done,
-                phase: Phase::Test,
-                task_type,
-                task,
-                probability,
-                draws: 0,
-                episode_return: flight.episode_return,
-                success: flight.success,
-                reason: flight.reason,
-                landing_distance_m: flight.landing_distance_m,
-                steps: flight.steps,
-                dd_loss,
-                critic_loss: f32::NAN,
-                actor_loss: f32::NAN,
-                task_type_after: task_type,
-            });
-        }
-        let successes = records.iter().filter(|r| r.success).count();
-        if let Some(acl) = self.acl.as_mut() {
-            acl.finish_test(successes);
-            let after = acl.task_type();
-            for r in &mut records {
-                r.task_type_after = after;
-            }
-        }
-        Ok(records)
-    }
+fn no_curriculum() -> RunError {
+    RunError::Invalid("a capability test without a curriculum".into())
 }

@@ -107,10 +107,13 @@ pub struct Sac {
 }
 
 impl Sac {
-    /// A new learner for `n_obs` observations and `n_act` actions, every weight drawn from `seed`.
+    /// A new learner whose actor sees `n_obs` values and critics `n_critic_obs` (more with a
+    /// privileged critic, `replay` module docs), for `n_act` actions, every weight drawn from
+    /// `seed`.
     pub fn new(
         config: SacConfig,
         n_obs: usize,
+        n_critic_obs: usize,
         n_act: usize,
         seed: u64,
     ) -> candle_core::Result<Self> {
@@ -122,7 +125,7 @@ impl Sac {
         let varmap = VarMap::new();
         let width = *config.hidden.last().unwrap_or(&1);
         let trunk_sizes = [vec![n_obs], config.hidden.clone()].concat();
-        let critic_sizes = [vec![n_obs + n_act], config.hidden.clone(), vec![1]].concat();
+        let critic_sizes = [vec![n_critic_obs + n_act], config.hidden.clone(), vec![1]].concat();
         let mut net = |name: &str, sizes: &[usize]| {
             Net::new(&varmap, name, sizes, Hidden::Relu, &mut rng, &device)
         };
@@ -223,15 +226,15 @@ impl Sac {
         let alpha = self.alpha()? as f64;
         let (gamma, tau) = (self.config.gamma, self.config.tau);
         let (next_act, next_log_prob) = self.sample(&batch.next_obs)?;
-        let q_next = q(&self.critic1_target, &batch.next_obs, &next_act)?.minimum(&q(
+        let q_next = q(&self.critic1_target, &batch.next_critic_obs, &next_act)?.minimum(&q(
             &self.critic2_target,
-            &batch.next_obs,
+            &batch.next_critic_obs,
             &next_act,
         )?)?;
         let soft_v = (q_next - (next_log_prob * alpha)?)?;
         let y = (&batch.reward + ((soft_v * (1.0 - &batch.done)?)? * gamma)?)?.detach();
-        let q1 = q(&self.critic1, &batch.obs, &batch.act)?;
-        let q2 = q(&self.critic2, &batch.obs, &batch.act)?;
+        let q1 = q(&self.critic1, &batch.critic_obs, &batch.act)?;
+        let q2 = q(&self.critic2, &batch.critic_obs, &batch.act)?;
         let critic_loss = ((&q1 - &y)?.sqr()?.mean_all()? + (&q2 - &y)?.sqr()?.mean_all()?)?;
         self.critic_opt.backward_step(&critic_loss)?;
         self.updates += 1;
@@ -241,9 +244,9 @@ impl Sac {
             for _ in 0..every {
                 let alpha = self.alpha()? as f64;
                 let (a, log_prob) = self.sample(&batch.obs)?;
-                let q_pi = q(&self.critic1, &batch.obs, &a)?.minimum(&q(
+                let q_pi = q(&self.critic1, &batch.critic_obs, &a)?.minimum(&q(
                     &self.critic2,
-                    &batch.obs,
+                    &batch.critic_obs,
                     &a,
                 )?)?;
                 let actor_loss = ((&log_prob * alpha)? - q_pi)?.mean_all()?;

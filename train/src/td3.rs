@@ -103,10 +103,13 @@ pub struct Td3 {
 }
 
 impl Td3 {
-    /// A new learner for `n_obs` observations and `n_act` actions, every weight drawn from `seed`.
+    /// A new learner whose actor sees `n_obs` values and critics `n_critic_obs` (more with a
+    /// privileged critic, `replay` module docs), for `n_act` actions, every weight drawn from
+    /// `seed`.
     pub fn new(
         config: Td3Config,
         n_obs: usize,
+        n_critic_obs: usize,
         n_act: usize,
         seed: u64,
     ) -> candle_core::Result<Self> {
@@ -131,10 +134,10 @@ impl Td3 {
         };
         let actor = net("actor", n_obs, n_act)?;
         let actor_target = net("actor_target", n_obs, n_act)?;
-        let critic1 = net("critic1", n_obs + n_act, 1)?;
-        let critic2 = net("critic2", n_obs + n_act, 1)?;
-        let critic1_target = net("critic1_target", n_obs + n_act, 1)?;
-        let critic2_target = net("critic2_target", n_obs + n_act, 1)?;
+        let critic1 = net("critic1", n_critic_obs + n_act, 1)?;
+        let critic2 = net("critic2", n_critic_obs + n_act, 1)?;
+        let critic1_target = net("critic1_target", n_critic_obs + n_act, 1)?;
+        let critic2_target = net("critic2_target", n_critic_obs + n_act, 1)?;
         actor_target.copy_from(&actor)?;
         critic1_target.copy_from(&critic1)?;
         critic2_target.copy_from(&critic2)?;
@@ -193,13 +196,13 @@ impl Td3 {
         let eps = Tensor::from_vec(eps, (n, self.n_act), &self.device)?;
         let next_act =
             (self.actor_target.forward(&batch.next_obs)?.tanh()? + eps)?.clamp(-1f32, 1f32)?;
-        let q1_next = q(&self.critic1_target, &batch.next_obs, &next_act)?;
-        let q2_next = q(&self.critic2_target, &batch.next_obs, &next_act)?;
+        let q1_next = q(&self.critic1_target, &batch.next_critic_obs, &next_act)?;
+        let q2_next = q(&self.critic2_target, &batch.next_critic_obs, &next_act)?;
         let not_done = (1.0 - &batch.done)?;
         let y = (&batch.reward + ((q1_next.minimum(&q2_next)? * not_done)? * c.gamma)?)?.detach();
         // Eq. 2: both critics regress onto y.
-        let q1 = q(&self.critic1, &batch.obs, &batch.act)?;
-        let q2 = q(&self.critic2, &batch.obs, &batch.act)?;
+        let q1 = q(&self.critic1, &batch.critic_obs, &batch.act)?;
+        let q2 = q(&self.critic2, &batch.critic_obs, &batch.act)?;
         let critic_loss = ((&q1 - &y)?.sqr()?.mean_all()? + (&q2 - &y)?.sqr()?.mean_all()?)?;
         self.critic_opt.backward_step(&critic_loss)?;
         self.updates += 1;
@@ -210,7 +213,7 @@ impl Td3 {
         // Eq. 3 and 4, delayed.
         if self.updates.checked_rem(self.config.policy_delay.max(1)) == Some(0) {
             let pi = self.actor.forward(&batch.obs)?.tanh()?;
-            let q_pi = q(&self.critic1, &batch.obs, &pi)?;
+            let q_pi = q(&self.critic1, &batch.critic_obs, &pi)?;
             let actor_loss = match bc {
                 None => q_pi.mean_all()?.neg()?,
                 Some((demos, alpha)) => {
@@ -304,7 +307,7 @@ mod tests {
             hidden: vec![32, 32],
             ..Td3Config::default()
         };
-        let mut td3 = Td3::new(config, 2, 3, seed).unwrap();
+        let mut td3 = Td3::new(config, 2, 2, 3, seed).unwrap();
         let buffer = demos(7);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let before = distance(&mut td3);

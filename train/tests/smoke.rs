@@ -174,3 +174,28 @@ fn demonstrations_are_checked() {
     td3.demos.bc_alpha = f64::NAN;
     assert!(td3.validate().is_err());
 }
+
+#[test]
+fn a_from_scratch_run_of_two_envs_repeats_bit_for_bit_on_any_number_of_threads() {
+    let mut config = TrainConfig::preset("scratch", Algo::Td3, Curriculum::LandAcl).unwrap();
+    // No teacher: no demonstrations, no cloning, no relabelling.
+    assert_eq!(config.demos, Demos::default());
+    assert_eq!(config.schedule.envs, 2);
+    config.episodes = 3;
+    config.env.max_episode_s = 2.0;
+    config.td3.hidden = vec![16, 16];
+    config.schedule.batch_size = 16;
+    config.schedule.random_steps = 10;
+    config.land_acl.test_every = 2;
+    config.land_acl.test_episodes = 1;
+    config.land_acl.test_successes = 1;
+    config.schedule.env_threads = 1;
+    let one = run(&config);
+    config.schedule.env_threads = 2;
+    let two = run(&config);
+    assert_eq!(format!("{one:?}"), format!("{two:?}"));
+    let train: Vec<_> = one.iter().filter(|r| r.phase == Phase::Train).collect();
+    assert_eq!(train.len(), 3);
+    assert!(train.iter().all(|r| r.critic_loss.is_finite()));
+    assert_eq!(one.iter().filter(|r| r.phase == Phase::Test).count(), 1);
+}

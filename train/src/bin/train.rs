@@ -42,7 +42,8 @@ struct RunArgs {
     /// Output directory (created).
     #[arg(long)]
     out: PathBuf,
-    /// Hyperparameter preset: paper (section 4) or fast (ours; README).
+    /// Hyperparameter preset: paper (section 4), scratch (ours: from scratch) or fast (ours:
+    /// from the PID baseline's demonstrations); docs/training.md.
     #[arg(long, default_value = "paper")]
     preset: String,
     /// TOML file overriding the preset (same layout as DIR/config.toml; not algo, curriculum or
@@ -206,6 +207,13 @@ struct TrialResult {
 }
 
 fn main() {
+    // candle splits every matrix product over RAYON_NUM_THREADS threads (default: every core);
+    // for these small networks one thread is 3-4x faster (`cargo bench -p train --bench
+    // learner`), and the cores go to the trials and the envs instead. Set before any thread
+    // exists; a user's own setting wins.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
     if let Err(e) = run() {
         let chain: Vec<String> = e.chain().map(|c| c.to_string()).collect();
         eprintln!("error: {}", chain.join(": ").replace('\n', " "));
@@ -311,20 +319,34 @@ fn run() -> Result<()> {
             .collect();
         drop(tx);
         let mut successes = std::collections::VecDeque::new();
+        let (mut episodes, mut steps) = (0usize, 0usize);
+        // The bar draws only on a terminal; a redirected run prints a line every 10 episodes.
+        let lines = !std::io::IsTerminal::is_terminal(&std::io::stderr());
         for record in rx {
             let wall_s = started.elapsed().as_secs_f64();
+            steps += record.steps;
             if record.phase == train::run::Phase::Train {
                 bar.inc(1);
+                episodes += 1;
                 successes.push_back(record.success);
                 if successes.len() > 20 {
                     successes.pop_front();
                 }
                 let rate = successes.iter().filter(|&&s| s).count() as f64 / successes.len() as f64;
-                bar.set_message(format!(
-                    "{} success(last 20) {:.0}%",
+                let progress = format!(
+                    "{}, success (last 20) {:.0} %, {:.0} steps/s",
                     record.task_type_after.name(),
-                    100.0 * rate
-                ));
+                    100.0 * rate,
+                    steps as f64 / wall_s.max(1e-9)
+                );
+                if lines && episodes % 10 == 0 {
+                    eprintln!(
+                        "train: {:.0} s, episode {episodes}/{}, {progress}",
+                        wall_s,
+                        config.episodes * config.trials
+                    );
+                }
+                bar.set_message(progress);
             }
             tracing::info!(
                 target: "train",
