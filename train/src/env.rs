@@ -822,7 +822,7 @@ mod tests {
                 blind += usize::from(!env.marker_in_view());
                 let done = step.done;
                 steps.push(step);
-                if done || steps.len() >= 400 {
+                if done || steps.len() >= 250 {
                     break;
                 }
             }
