@@ -1,5 +1,5 @@
 """End-to-end: `sitl` must look like PX4 SITL to a real MAVLink client (pymavlink over UDP).
-Facts checked here come from ../shared/reference/px4-interop.md."""
+The facts checked are PX4 SITL's behaviour as docs/sitl.md describes it."""
 
 import math
 import socket
