@@ -32,12 +32,17 @@ def main():
         a = json.loads((out / f"{name}.eval-a.json").read_text())
         with open(out / name / "metrics.csv") as f:
             rows = [r for r in csv.DictReader(f) if r["phase"] == "train"]
+        config = (out / name / "config.toml").read_text()
+        preset = next((line.split("=", 1)[1].strip().strip('"') for line in config.splitlines()
+                       if line.startswith("preset")), "?")
         runs[(algo, curriculum)].append({
-            "seed": seed, "a": a, "b": b,
+            "seed": seed, "a": a, "b": b, "preset": preset,
             "train_success": sum(int(r["success"]) for r in rows) / len(rows),
             "wall_s": float(rows[-1]["wall_s"]) if rows else None,
         })
-    print("| learner (preset fast, seeds) | b: success | b: landing distance m, mean (sigma) | "
+    presets = sorted({r["preset"] for rs in runs.values() for r in rs})
+    print(f"| learner (preset {', '.join(presets)}, seeds) | b: success | "
+          "b: landing distance m, mean (sigma) | "
           "a: success | training episodes landed | training wall s |")
     print("|---|---|---|---|---|---|")
     for key, name in NAMES.items():
