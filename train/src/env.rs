@@ -57,6 +57,10 @@ pub struct RewardParams {
     /// shaping, Ng et al. 1999). It reads the simulator's true state, so it exists in training
     /// only; the policy never sees it.
     pub progress_per_m: f32,
+    /// Subtracted from every step's reward: this much times the squared change of the action
+    /// since the previous step (default 0: eqs. 5-6 as written). A jittery policy swings the
+    /// airframe, and with it the camera, from step to step, so that the LVS loses the marker.
+    pub action_change_penalty: f32,
 }
 
 impl Default for RewardParams {
@@ -67,6 +71,7 @@ impl Default for RewardParams {
             step_penalty: 2.0,
             rc_cell_threshold: 0.0,
             progress_per_m: 0.0,
+            action_change_penalty: 0.0,
         }
     }
 }
@@ -305,7 +310,7 @@ impl EnvParams {
 }
 
 /// Length of [`LandingEnv::privileged`].
-pub const PRIVILEGED_LEN: usize = 6;
+pub const PRIVILEGED_LEN: usize = 9;
 
 /// The result of one control step.
 #[derive(Clone, Debug, PartialEq)]
@@ -338,6 +343,8 @@ pub struct LandingEnv {
     frame_complete: bool,
     lvs_output: LvsOutput,
     obs: Vec<f32>,
+    /// The previous step's action (zero at a reset).
+    last_action: [f32; 3],
     end: Option<EpisodeEnd>,
 }
 
@@ -378,6 +385,7 @@ impl LandingEnv {
                 frames_since_detection: 0,
             },
             obs: Vec::with_capacity(params.layout.n_values()),
+            last_action: [0.0; 3],
             end: None,
             contract: params.contract(BTreeMap::new()),
             params,
@@ -401,6 +409,7 @@ impl LandingEnv {
         let spec = self.params.episode_spec(spec);
         self.world = World::new(&spec, &self.world_params, seed);
         self.end = None;
+        self.last_action = [0.0; 3];
         self.lvs.reset();
         self.observer.reset();
         if self.params.camera.noise_std > 0.0 {
@@ -470,17 +479,26 @@ impl LandingEnv {
         }
     }
 
-    /// What only the simulator knows, for a privileged critic (never the actor): the marker's
-    /// true position relative to the UAV, NED, m, and the UGV's true velocity relative to the
-    /// UAV's, NED, m/s.
+    /// What the observation does not hold, for a privileged critic (never the actor): the
+    /// marker's true position relative to the UAV, NED, m, the UGV's true velocity relative to
+    /// the UAV's, NED, m/s, and the previous action (which the action-change penalty depends
+    /// on).
     pub fn privileged(&self) -> [f32; PRIVILEGED_LEN] {
         let world = &self.world;
         let offset = world.marker_position_ned_m() - world.uav().position_ned_m;
         let relative = world.ugv().velocity_ned_m_s() - world.uav().velocity_ned_m_s;
+        let [a, b, c] = self.last_action;
         [
-            offset.x, offset.y, offset.z, relative.x, relative.y, relative.z,
+            offset.x as f32,
+            offset.y as f32,
+            offset.z as f32,
+            relative.x as f32,
+            relative.y as f32,
+            relative.z as f32,
+            a,
+            b,
+            c,
         ]
-        .map(|v| v as f32)
     }
 
     /// Whether any part of the marker can be in the camera's view: the bounding box of its
@@ -538,10 +556,17 @@ impl LandingEnv {
         self.observe();
         let reward = &self.params.reward;
         let progress_m = (distance_before_m - self.marker_distance_m()) as f32;
+        let change: f32 = action
+            .iter()
+            .zip(&self.last_action)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum();
+        self.last_action = action;
         Step {
             obs: self.obs.clone(),
             reward: reward.reward(&self.lvs_output, self.end.as_ref())
-                + reward.progress_per_m * progress_m,
+                + reward.progress_per_m * progress_m
+                - reward.action_change_penalty * change,
             done: self.end.is_some(),
             end: self.end,
         }
@@ -849,6 +874,34 @@ mod tests {
         }
         assert!(reacquired >= 2, "acquisitions after a loss: {reacquired}");
         assert!(blind >= 10, "frames without the marker in view: {blind}");
+    }
+
+    #[test]
+    fn the_action_change_penalty_charges_the_squared_change_and_the_critic_sees_the_last_action() {
+        let run = |penalty: f32, actions: &[[f32; 3]]| {
+            let mut env = LandingEnv::new(EnvParams {
+                reward: RewardParams {
+                    action_change_penalty: penalty,
+                    ..RewardParams::default()
+                },
+                ..EnvParams::default()
+            })
+            .expect("valid");
+            env.reset(&spec("a", 4), 4);
+            let rewards: Vec<f32> = actions.iter().map(|&a| env.step(a).reward).collect();
+            (rewards, env.privileged())
+        };
+        let actions = [[0.5, 0.0, 0.0], [0.5, 0.0, 0.0], [-0.5, 0.0, 0.2]];
+        let (plain, _) = run(0.0, &actions);
+        let (penalised, privileged) = run(2.0, &actions);
+        // Changes from the reset's zero action: 0.25, then 0, then 1 + 0.04.
+        for (k, change) in [0.25f32, 0.0, 1.04].into_iter().enumerate() {
+            assert!(
+                (plain[k] - penalised[k] - 2.0 * change).abs() < 1e-5,
+                "step {k}"
+            );
+        }
+        assert_eq!(privileged[6..], [-0.5, 0.0, 0.2]);
     }
 
     #[test]
