@@ -6,7 +6,12 @@ use train::run::{Curriculum, Demos, EpisodeRecord, Phase, TrainConfig, Trial};
 
 /// Short episodes and few updates, so a debug build runs them in seconds.
 fn tiny(algo: Algo, curriculum: Curriculum) -> TrainConfig {
-    let mut config = TrainConfig::preset("paper", algo, curriculum).unwrap();
+    tiny_of("paper", algo, curriculum)
+}
+
+/// Preset `preset` with short episodes and few updates.
+fn tiny_of(preset: &str, algo: Algo, curriculum: Curriculum) -> TrainConfig {
+    let mut config = TrainConfig::preset(preset, algo, curriculum).unwrap();
     config.episodes = 2;
     config.env.max_episode_s = 2.0;
     config.td3.hidden = vec![16, 16];
@@ -177,18 +182,14 @@ fn demonstrations_are_checked() {
 
 #[test]
 fn a_from_scratch_run_of_two_envs_repeats_bit_for_bit_on_any_number_of_threads() {
-    let mut config = TrainConfig::preset("scratch", Algo::Td3, Curriculum::LandAcl).unwrap();
+    let mut config = tiny_of("scratch", Algo::Td3, Curriculum::LandAcl);
     // No teacher: no demonstrations, no cloning, no relabelling.
     assert_eq!(config.demos, Demos::default());
     assert_eq!(config.schedule.envs, 2);
     config.episodes = 3;
-    config.env.max_episode_s = 2.0;
-    config.td3.hidden = vec![16, 16];
     config.schedule.batch_size = 16;
     config.schedule.random_steps = 10;
     config.land_acl.test_every = 2;
-    config.land_acl.test_episodes = 1;
-    config.land_acl.test_successes = 1;
     config.schedule.env_threads = 1;
     let one = run(&config);
     config.schedule.env_threads = 2;
