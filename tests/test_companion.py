@@ -4,7 +4,7 @@ link, the LVSF camera stream), watched from the GCS link with pymavlink.
 Policies: `export_random` (a seeded random actor with a full contract) and a *hover* policy made
 from it by zeroing its last layer (tanh(0) = 0: it commands zero velocity, so the vehicle holds
 over the marker and the failsafe tests see only what they inject). The landing tests fly the
-shipped policy, `LANDING_POLICY` or models/land-acl-td3.onnx, and are skipped until it exists.
+shipped policy, `LANDING_POLICY` or models/land-acl-td3.onnx, and fail if it is missing.
 """
 
 import csv
@@ -25,6 +25,14 @@ from conftest import COMPANION_BIN, HOLD, LAND, OFFBOARD, ROOT, RTL, M, wall
 from test_policy import assert_one_error_line, export_random
 
 LANDING_POLICY = os.environ.get("LANDING_POLICY", str(ROOT / "models" / "land-acl-td3.onnx"))
+
+
+def landing_policy():
+    """The policy the landing tests fly; a missing one fails them (the repository ships it)."""
+    assert os.path.exists(LANDING_POLICY), f"no policy at {LANDING_POLICY} (LANDING_POLICY names another)"
+    return LANDING_POLICY
+
+
 POSCTL = 3 << 16
 # The UGV waits 1.5 m north of home, its plate 0.4 m up, until the UAV reaches 3.5 m (which
 # these tests reach only when climbing to reacquire). From 2.5 m the marker is 35 degrees off the
@@ -330,7 +338,6 @@ def test_camera_stream_cut_mid_flight_engages_the_marker_lost_failsafe(start_sit
     assert summary["frames_processed"] > 0 and summary["detections"] > 0, "flown on the marker before the cut"
 
 
-@pytest.mark.skipif(not os.path.exists(LANDING_POLICY), reason=f"no policy at {LANDING_POLICY}")
 def test_a_frozen_camera_is_no_fresh_frame_and_engages_the_marker_lost_failsafe(start_sitl, start_companion,
                                                                               tmp_path):
     """sitl freezes its camera 1 s into the landing: it resends its last frame (same sequence
@@ -339,7 +346,7 @@ def test_a_frozen_camera_is_no_fresh_frame_and_engages_the_marker_lost_failsafe(
     hands over to Land (T2), and both programs report it."""
     s = start_sitl("--once", "--scenario", "a", "--seed", "0", "--camera-freeze-s", "60",
                    "--camera-freeze-after-s", "1", connect=False)
-    c = start_companion(s.instance, tmp_path, LANDING_POLICY, "--marker-lost-hold-s", "1",
+    c = start_companion(s.instance, tmp_path, landing_policy(), "--marker-lost-hold-s", "1",
                         "--marker-lost-abort-s", "4")
     rc, summary = c.wait(wall(120))
     assert s.proc.wait(timeout=wall(60)) == 0, "sitl judged the episode (the Land) and exited"
@@ -396,9 +403,6 @@ def test_a_gcs_mode_change_is_respected(start_sitl, start_companion, gcs_for, tm
     assert gcs.heartbeat(lambda m: m.custom_mode != mode, sim_timeout_s=3) is None
 
 
-@pytest.mark.skipif(not os.path.exists(LANDING_POLICY),
-                    reason=f"the shipped policy {LANDING_POLICY} does not exist; "
-                           "set LANDING_POLICY to fly another")
 @pytest.mark.parametrize("scenario", ["a", "b"])
 def test_the_policy_lands_on_the_moving_ugv(start_sitl, start_companion, tmp_path, scenario):
     """The closed loop over real UDP lands the shipped policy on the moving UGV in every seeded
@@ -408,7 +412,7 @@ def test_the_policy_lands_on_the_moving_ugv(start_sitl, start_companion, tmp_pat
         s = start_sitl("--once", "--scenario", scenario, "--seed", str(seed), connect=False)
         run_dir = tmp_path / f"seed{seed}"
         run_dir.mkdir()
-        c = start_companion(s.instance, run_dir, LANDING_POLICY)
+        c = start_companion(s.instance, run_dir, landing_policy())
         rc, summary = c.wait(wall(150))
         assert s.proc.wait(timeout=wall(15)) == 0
         time.sleep(0.2)

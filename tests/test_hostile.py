@@ -18,7 +18,7 @@ import pytest
 from pymavlink import mavutil
 
 from conftest import M, wall
-from test_companion import LANDING_POLICY, start_companion  # noqa: F401
+from test_companion import landing_policy, start_companion  # noqa: F401
 
 # What the companion's own supervisor ends a flight with; anything else (yielded to a fake mode,
 # landed_not_disarmed after a fake ON_GROUND, link_lost, bad_action) would mean hostile input
@@ -116,11 +116,10 @@ class Flood:
         return self.sent
 
 
-@pytest.mark.skipif(not os.path.exists(LANDING_POLICY), reason=f"no policy at {LANDING_POLICY}")
 def test_hostile_input_while_flying_changes_nothing_or_fails_safe_and_both_programs_report(
         start_sitl, start_companion, tmp_path):  # noqa: F811
     s = start_sitl("--once", "--scenario", "a", "--seed", "0", connect=False)
-    c = start_companion(s.instance, tmp_path, LANDING_POLICY)
+    c = start_companion(s.instance, tmp_path, landing_policy())
     flood = Flood(s.instance, lambda: "to=Takeoff" in c.stderr(), seed=6)
     try:
         rc, summary = c.wait(wall(150))
