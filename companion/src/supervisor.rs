@@ -363,7 +363,7 @@ impl Supervisor {
         }
         if i.range_m.is_some_and(|r| r <= c.final_descent_range_m) {
             let [north, east, _] = self.policy_velocity;
-            return Decision::FinalDescent([north, east, c.final_descent_m_s]);
+            return Decision::FinalDescent(c.limits.clamp([north, east, c.final_descent_m_s]));
         }
         if let Some(action) = i.action {
             let Ok((velocity, raw)) = action else {
@@ -387,7 +387,7 @@ impl Supervisor {
             } else {
                 0.0
             };
-            return Decision::Reacquire([0.0, 0.0, climb]);
+            return Decision::Reacquire(c.limits.clamp([0.0, 0.0, climb]));
         }
         Decision::Policy(self.policy_velocity)
     }
@@ -597,21 +597,55 @@ mod tests {
     }
 
     #[test]
-    fn the_same_inputs_give_the_same_decisions() {
-        let run = || {
-            let mut s = Supervisor::new(FlightConfig::default(), 0.0);
-            (0..200)
-                .map(|k| {
-                    let t = f64::from(k) * 0.1;
-                    s.decide(&Inputs {
-                        detected: Some(k % 37 < 20),
-                        altitude_m: 3.5 - 0.01 * k as f32,
-                        action: Some(Ok(([0.01 * k as f32, 0.0, 0.3], [0.5, 0.0, 0.3]))),
-                        ..inputs(t)
-                    })
-                })
-                .collect::<Vec<_>>()
+    fn any_inputs_give_velocities_within_the_limits() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let tight = FlightConfig {
+            limits: VelocityLimits {
+                mpc_xy_vel_max_m_s: 0.8,
+                mpc_z_vel_max_up_m_s: 0.3,
+                mpc_z_vel_max_dn_m_s: 0.2,
+            },
+            final_descent_m_s: 2.0,
+            reacquire_climb_m_s: 2.0,
+            ..FlightConfig::default()
         };
-        assert_eq!(run(), run());
+        let mut checked = [0usize; 3];
+        for config in [FlightConfig::default(), tight] {
+            let l = config.limits;
+            for flight in 0..50 {
+                let mut s = Supervisor::new(config.clone(), 0.0);
+                for k in 0..100 {
+                    let mut v = || rng.random_range(-40.0f32..40.0);
+                    let velocity = [v(), v(), v()];
+                    let raw = [0; 3].map(|_| rng.random_range(-1.0f32..1.0));
+                    let i = Inputs {
+                        t_s: f64::from(k) * 0.1 + f64::from(flight),
+                        altitude_m: rng.random_range(0.0..8.0),
+                        range_m: rng.random_bool(0.8).then(|| rng.random_range(0.0..6.0)),
+                        detected: [None, Some(false), Some(true)][rng.random_range(0..3)],
+                        action: rng.random_bool(0.9).then_some(Ok((velocity, raw))),
+                        ..inputs(0.0)
+                    };
+                    let (kind, [n, e, d]) = match s.decide(&i) {
+                        Decision::Policy(v) => (0, v),
+                        Decision::Reacquire(v) => (1, v),
+                        Decision::FinalDescent(v) => (2, v),
+                        Decision::Stop(_) => break,
+                    };
+                    checked[kind] += 1;
+                    assert!([n, e, d].iter().all(|x| x.is_finite()), "{n} {e} {d}");
+                    assert!(n.hypot(e) <= l.mpc_xy_vel_max_m_s * (1.0 + 1e-6), "{n} {e}");
+                    assert!(
+                        (-l.mpc_z_vel_max_up_m_s..=l.mpc_z_vel_max_dn_m_s).contains(&d),
+                        "{d}"
+                    );
+                }
+            }
+        }
+        assert!(
+            checked.iter().all(|&n| n > 10),
+            "every kind of decision met: {checked:?}"
+        );
     }
 }
