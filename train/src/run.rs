@@ -166,10 +166,11 @@ impl TrainConfig {
         match name {
             "paper" => Ok(paper),
             // From scratch, no teacher: the observation the companion builds from the LVS and
-            // PX4's telemetry (normalised), eqs. 5-6 plus a progress reward, a privileged
-            // critic, 20 s training episodes, and the usual off-policy schedule (one update per
-            // env step on batches of 128 after a random warm-up) instead of the paper's 50
-            // updates per episode on batches of 16. docs/training.md has why, measured.
+            // PX4's telemetry, eqs. 5-6 plus a progress reward, a privileged critic, and the
+            // usual off-policy schedule (one update per env step on batches of 128 after a
+            // random warm-up) instead of the paper's 50 updates per episode on batches of 16:
+            // the best of the variants measured in docs/training.md (normalised observations
+            // and 20 s episodes did worse).
             "scratch" => Ok(Self {
                 schedule: Schedule {
                     batch_size: 128,
@@ -178,9 +179,6 @@ impl TrainConfig {
                     updates_per_step: 1.0,
                     random_steps: 2_000,
                     privileged_critic: true,
-                    normalize_observations: true,
-                    envs: 2,
-                    env_threads: 2,
                     ..Schedule::default()
                 },
                 td3: Td3Config {
@@ -198,8 +196,6 @@ impl TrainConfig {
                 },
                 env: EnvParams {
                     layout: ObservationLayout::Lvs9AltVel,
-                    // A landing takes under 10 s; 30 s spends most steps on lost flights.
-                    max_episode_s: 20.0,
                     reward: RewardParams {
                         progress_per_m: 10.0,
                         ..RewardParams::default()

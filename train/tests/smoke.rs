@@ -185,7 +185,8 @@ fn a_from_scratch_run_of_two_envs_repeats_bit_for_bit_on_any_number_of_threads()
     let mut config = tiny_of("scratch", Algo::Td3, Curriculum::LandAcl);
     // No teacher: no demonstrations, no cloning, no relabelling.
     assert_eq!(config.demos, Demos::default());
-    assert_eq!(config.schedule.envs, 2);
+    config.schedule.envs = 2;
+    config.schedule.normalize_observations = true;
     config.episodes = 3;
     config.schedule.batch_size = 16;
     config.schedule.random_steps = 10;
