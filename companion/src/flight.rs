@@ -31,7 +31,8 @@ use crate::link::{Link, LinkCounts, LinkError, Px4Mode, Telemetry, Tlog};
 use crate::offboard::{velocity_setpoint, Offboard};
 use crate::policy::{Contract, Policy};
 use crate::supervisor::{
-    AbortAction, Cadence, Decision, FlightConfig, Inputs, PolicyOutput, Stop, Supervisor,
+    AbortAction, Cadence, Decision, FlightConfig, Inputs, PolicyAction, PolicyOutput, Stop,
+    Supervisor,
 };
 
 /// `companion [fly flags]`: the landing flight.
@@ -421,7 +422,10 @@ impl Flight {
         let detected = step.lvs.detection.is_some();
         self.detections += u64::from(detected);
         let action = match (&step.action, step.velocity_ned_m_s) {
-            (Ok(a), Some(v)) => Ok((v, *a)),
+            (Ok(a), Some(v)) => Ok(PolicyAction {
+                velocity_ned_m_s: v,
+                action: *a,
+            }),
             (Err(e), _) => {
                 tracing::error!(error = %e, "the policy failed");
                 Err(())
@@ -474,7 +478,7 @@ impl Flight {
             detected: p.detected,
             center_px: p.center_px,
             observation: self.control.observation(),
-            action: p.action.ok().map(|(_, a)| a),
+            action: p.action.ok().map(|a| a.action),
             velocity,
             sent,
             latency_us,
@@ -585,7 +589,7 @@ impl Flight {
                 return Ok(self.summary("link_lost", e.to_string(), started_s));
             }
             if let Some(p) = self.next_period()? {
-                let velocity = p.action.ok().map(|(v, _)| limits.clamp(v));
+                let velocity = p.action.ok().map(|a| limits.clamp(a.velocity_ned_m_s));
                 self.end_period(&p, velocity, false)?;
             }
         }
@@ -652,7 +656,7 @@ impl Flight {
         };
         self.enter(Phase::StartOffboard);
         let first_velocity = match first.action {
-            Ok((v, _)) => c.limits.clamp(v),
+            Ok(a) => c.limits.clamp(a.velocity_ned_m_s),
             Err(()) => [0.0; 3],
         };
         let offboard = Offboard::new(Arc::clone(&self.link));

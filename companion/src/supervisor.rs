@@ -291,9 +291,17 @@ pub struct Inputs {
     pub action: Option<PolicyOutput>,
 }
 
-/// One period's policy output: (the velocity scaled from the action, NED, m/s; the raw action),
-/// or Err when the policy failed.
-pub type PolicyOutput = Result<([f32; 3], [f32; 3]), ()>;
+/// One period's policy output, or Err when the policy failed.
+pub type PolicyOutput = Result<PolicyAction, ()>;
+
+/// What the policy asked for in one period.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PolicyAction {
+    /// The velocity scaled from the action, NED, m/s.
+    pub velocity_ned_m_s: [f32; 3],
+    /// The action as the policy gave it (in [-1, 1] per axis when it behaves).
+    pub action: [f32; 3],
+}
 
 /// The decisions of one OFFBOARD flight.
 #[derive(Debug, Clone)]
@@ -366,7 +374,11 @@ impl Supervisor {
             return Decision::FinalDescent(c.limits.clamp([north, east, c.final_descent_m_s]));
         }
         if let Some(action) = i.action {
-            let Ok((velocity, raw)) = action else {
+            let Ok(PolicyAction {
+                velocity_ned_m_s: velocity,
+                action: raw,
+            }) = action
+            else {
                 return Decision::Stop(Stop::BadAction);
             };
             let limit = 1.0 + c.action_tolerance;
@@ -397,6 +409,13 @@ impl Supervisor {
 mod tests {
     use super::*;
 
+    fn output(velocity_ned_m_s: [f32; 3], action: [f32; 3]) -> PolicyOutput {
+        Ok(PolicyAction {
+            velocity_ned_m_s,
+            action,
+        })
+    }
+
     fn inputs(t_s: f64) -> Inputs {
         Inputs {
             t_s,
@@ -406,7 +425,7 @@ mod tests {
             distance_m: 1.0,
             range_m: Some(3.0),
             detected: Some(true),
-            action: Some(Ok(([0.5, 0.0, 0.2], [0.1, 0.0, 0.2]))),
+            action: Some(output([0.5, 0.0, 0.2], [0.1, 0.0, 0.2])),
         }
     }
 
@@ -451,7 +470,7 @@ mod tests {
         // Lost for less than T1: the policy's velocity of the reused state flies on.
         let lost = Inputs {
             detected: Some(false),
-            action: Some(Ok(([0.4, 0.1, 0.2], [0.0; 3]))),
+            action: Some(output([0.4, 0.1, 0.2], [0.0; 3])),
             ..inputs(11.0)
         };
         assert_eq!(s.decide(&lost), Decision::Policy([0.4, 0.1, 0.2]));
@@ -503,7 +522,7 @@ mod tests {
         let low = Inputs {
             range_m: Some(0.15),
             detected: Some(false),
-            action: Some(Ok(([0.0, 0.0, -1.0], [0.0, 0.0, -1.0]))),
+            action: Some(output([0.0, 0.0, -1.0], [0.0, 0.0, -1.0])),
             ..inputs(3.0)
         };
         assert_eq!(s.decide(&low), Decision::FinalDescent([0.5, 0.0, 0.5]));
@@ -530,7 +549,7 @@ mod tests {
             [0.0, 0.0, f32::INFINITY],
         ] {
             let i = Inputs {
-                action: Some(Ok(([0.0; 3], raw))),
+                action: Some(output([0.0; 3], raw)),
                 ..inputs(1.0)
             };
             assert_eq!(stop(i), Decision::Stop(Stop::BadAction), "{raw:?}");
@@ -624,7 +643,7 @@ mod tests {
                         altitude_m: rng.random_range(0.0..8.0),
                         range_m: rng.random_bool(0.8).then(|| rng.random_range(0.0..6.0)),
                         detected: [None, Some(false), Some(true)][rng.random_range(0..3)],
-                        action: rng.random_bool(0.9).then_some(Ok((velocity, raw))),
+                        action: rng.random_bool(0.9).then_some(output(velocity, raw)),
                         ..inputs(0.0)
                     };
                     let (kind, [n, e, d]) = match s.decide(&i) {
