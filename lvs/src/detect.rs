@@ -679,6 +679,13 @@ struct SearchRegion {
     scale: f64,
 }
 
+/// A detection's corners, frame pixels, as the region search takes them.
+fn corners_f64(detection: &Detection) -> [Point; 4] {
+    detection
+        .corners_px
+        .map(|c| [f64::from(c[0]), f64::from(c[1])])
+}
+
 /// Which template descriptors a search matches against.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Views {
@@ -854,29 +861,24 @@ impl MarkerDetector {
     /// [`crate::LandingVisionSystem::acquire`] does, after the frame's output). Deterministic; never
     /// panics, whatever `previous` holds.
     pub fn track(&mut self, frame: &GrayImage, previous: &Detection) -> Option<Detection> {
-        let corners = previous
-            .corners_px
-            .map(|c| [f64::from(c[0]), f64::from(c[1])]);
         let tp = &self.params.tracking;
         let (expansion, window) = (tp.roi_expansion, tp.template_window);
-        self.search_near(frame, corners, expansion, window, Search::Tracking)
+        self.search_near(
+            frame,
+            corners_f64(previous),
+            expansion,
+            window,
+            Search::Tracking,
+        )
     }
 
-    /// Searches the region around `corners` (where the marker is expected, frame pixels): the
-    /// quadrilateral's bounding box expanded by `expansion` (or by `min_margin_px` plus ORB's
-    /// border if that is more), clipped to the frame and resampled as [`TrackParams`]
-    /// describes, with the ORB of `purpose`, against the straight template views of the sides
-    /// in `window` x the expected side, then every view of them.
     /// The frame pixels [`MarkerDetector::track`] reads for `previous` in a `w` x `h` frame:
     /// `[x0, y0, x1, y1)` (None when it would search nothing). A frame that holds the right
     /// pixels there and anything elsewhere tracks exactly as the whole frame does.
     pub fn tracking_region(&self, w: u32, h: u32, previous: &Detection) -> Option<[u32; 4]> {
-        let corners = previous
-            .corners_px
-            .map(|c| [f64::from(c[0]), f64::from(c[1])]);
         let expansion = self.params.tracking.roi_expansion;
         let r = self
-            .search_region(w, h, corners, expansion, Search::Tracking)?
+            .search_region(w, h, corners_f64(previous), expansion, Search::Tracking)?
             .region;
         let corner = |a: usize, b: usize| u32::try_from(a + b).ok();
         Some([
@@ -978,6 +980,11 @@ impl MarkerDetector {
         })
     }
 
+    /// Searches the region around `corners` (where the marker is expected, frame pixels): the
+    /// quadrilateral's bounding box expanded by `expansion` (or by `min_margin_px` plus ORB's
+    /// border if that is more), clipped to the frame and resampled as [`TrackParams`]
+    /// describes, with the ORB of `purpose`, against the straight template views of the sides
+    /// in `window` x the expected side, then every view of them.
     fn search_near(
         &mut self,
         frame: &GrayImage,
