@@ -458,8 +458,9 @@ impl LandingEnv {
         }
         self.frame_complete = !partial;
         self.lvs_output = self.lvs.process(&self.frame);
-        let blind = self.params.skip_blind_acquisitions && !self.marker_in_view();
-        if self.lvs.acquisition_due() && !blind {
+        if self.lvs.acquisition_due()
+            && !(self.params.skip_blind_acquisitions && !self.marker_in_view())
+        {
             self.complete_frame();
             self.lvs.acquire(&self.frame);
         }
@@ -505,17 +506,15 @@ impl LandingEnv {
     /// projected corners meets the image (also when a corner is behind the camera).
     fn marker_in_view(&self) -> bool {
         let scene = Scene::of(&self.world);
-        let (ugv, up) = (self.world.ugv(), self.world.ugv_params());
-        let half = 0.5 * lvs::marker::MARKER_SIDE_M;
+        let corners = sitl::camera::views::marker_corners_ned_m(
+            self.world.ugv(),
+            self.world.ugv_params(),
+            self.camera.marker_side_m(),
+        );
         let mut lo = [f64::INFINITY; 2];
         let mut hi = [f64::NEG_INFINITY; 2];
-        for (df, dr) in [(-half, -half), (-half, half), (half, -half), (half, half)] {
-            let corner = ugv.point_ned_m(
-                up.marker_forward_m + df,
-                up.marker_right_m + dr,
-                -up.plate_height_m,
-            );
-            let Some((u, v)) = self.camera.project(&scene, &corner) else {
+        for corner in &corners {
+            let Some((u, v)) = self.camera.project(&scene, corner) else {
                 return true;
             };
             lo = [lo[0].min(u), lo[1].min(v)];

@@ -85,11 +85,6 @@ impl ReplayBuffer {
         self.capacity
     }
 
-    /// Width of the actor's part of an observation.
-    pub fn n_actor_obs(&self) -> usize {
-        self.n_actor_obs
-    }
-
     /// Stores one transition, overwriting the oldest when full; `obs` and `next_obs` are the
     /// critic's (all `n_obs` values). `done` marks a terminal s'
     /// (success, crash): a time limit is not terminal for the value target, and the caller says so.
