@@ -17,7 +17,7 @@
 //! > 0 every later actor update is TD3+BC's (Fujimoto & Gu 2021) on a demonstration batch.
 
 use crate::baseline::PidParams;
-use crate::env::{EnvError, EnvParams, LandingEnv, RewardParams, PRIVILEGED_LEN};
+use crate::env::{EnvError, EnvParams, LandingEnv, RewardParams, Step, PRIVILEGED_LEN};
 use crate::evaluate::{PidPilot, Pilot};
 use crate::land_acl::{LandAcl, LandAclConfig, Proposal, Task, TaskType};
 use crate::learner::{Algo, Learner, Schedule};
@@ -359,11 +359,8 @@ pub struct EpisodeRecord {
 /// An episode in flight in one of the trial's envs.
 struct Slot {
     phase: Phase,
-    task_type: TaskType,
-    task: Task,
-    /// DD's success probability for it (NaN without a curriculum).
-    probability: f32,
-    draws: usize,
+    /// The task and where it came from (a probability of NaN: no curriculum).
+    proposal: Proposal,
     obs: Vec<f32>,
     critic_obs: Vec<f32>,
     episode_return: f32,
@@ -494,7 +491,26 @@ impl Trial {
         critic_obs
     }
 
-    /// Starts an episode of `task` in env `i`.
+    /// Stores env `i`'s `step`, flown with `action` from `critic_obs`, in the replay buffer and
+    /// adds its next observation to the normalisation's statistics; that observation (the
+    /// critic's) and whether the step ended in a terminal state.
+    fn store(
+        &mut self,
+        i: usize,
+        critic_obs: &[f32],
+        action: &[f32; 3],
+        step: &Step,
+    ) -> (Vec<f32>, bool) {
+        let next_critic_obs = self.critic_obs(i, &step.obs);
+        self.learner.observe(&next_critic_obs);
+        // A timeout is no terminal state: the value target still bootstraps from it.
+        let terminal = step.end.is_some_and(|e| e.reason != EndReason::Timeout);
+        self.replay
+            .push(critic_obs, action, step.reward, &next_critic_obs, terminal);
+        (next_critic_obs, terminal)
+    }
+
+    /// Starts an episode of the proposed task in env `i`.
     fn start(&mut self, i: usize, phase: Phase, proposal: Proposal) {
         let seed = self.episode_rng.next_u64();
         let obs = self.envs.reset(i, &proposal.task.episode(seed), seed);
@@ -503,10 +519,7 @@ impl Trial {
         self.pids[i].reset();
         self.slots[i] = Some(Slot {
             phase,
-            task_type: proposal.task_type,
-            task: proposal.task,
-            probability: proposal.probability,
-            draws: proposal.draws,
+            proposal,
             obs,
             critic_obs,
             episode_return: 0.0,
@@ -613,23 +626,10 @@ impl Trial {
                 .zip(actions.iter().zip(labels))
                 .enumerate()
             {
-                if self.slots[i].is_none() {
-                    continue;
-                }
-                let next_critic_obs = self.critic_obs(i, &step.obs);
-                self.learner.observe(&next_critic_obs);
-                let Some(slot) = self.slots[i].as_mut() else {
+                let Some(mut slot) = self.slots[i].take() else {
                     continue;
                 };
-                // A timeout is no terminal state: the value target still bootstraps from it.
-                let terminal = step.end.is_some_and(|e| e.reason != EndReason::Timeout);
-                self.replay.push(
-                    &slot.critic_obs,
-                    action,
-                    step.reward,
-                    &next_critic_obs,
-                    terminal,
-                );
+                let (next_critic_obs, terminal) = self.store(i, &slot.critic_obs, action, &step);
                 if let Some(label) = label {
                     self.demos.push(
                         &slot.critic_obs,
@@ -643,8 +643,9 @@ impl Trial {
                 slot.steps += 1;
                 slot.obs = step.obs;
                 slot.critic_obs = next_critic_obs;
-                if let Some(end) = step.end {
-                    records.extend(self.finish(i, &end)?);
+                match step.end {
+                    Some(end) => records.extend(self.finish(slot, &end)?),
+                    None => self.slots[i] = Some(slot),
                 }
             }
             if !records.is_empty() {
@@ -653,21 +654,19 @@ impl Trial {
         }
     }
 
-    /// The end of env `i`'s episode: a training episode's updates and record, or a test
+    /// The end of `slot`'s episode: a training episode's updates and record, or a test
     /// episode's outcome (and the test's records once its last episode ended).
-    fn finish(&mut self, i: usize, end: &EpisodeEnd) -> Result<Vec<EpisodeRecord>, RunError> {
-        let slot = self.slots[i]
-            .take()
-            .ok_or_else(|| RunError::Invalid("an episode ended in an idle env".into()))?;
+    fn finish(&mut self, slot: Slot, end: &EpisodeEnd) -> Result<Vec<EpisodeRecord>, RunError> {
+        let proposal = slot.proposal;
         let success = end.outcome == Outcome::Success;
         let mut record = EpisodeRecord {
             trial: self.index,
             episode: self.episodes_done,
             phase: slot.phase,
-            task_type: slot.task_type,
-            task: slot.task,
-            probability: slot.probability,
-            draws: slot.draws,
+            task_type: proposal.task_type,
+            task: proposal.task,
+            probability: proposal.probability,
+            draws: proposal.draws,
             episode_return: slot.episode_return,
             success,
             reason: end.reason,
@@ -676,11 +675,11 @@ impl Trial {
             dd_loss: f32::NAN,
             critic_loss: f32::NAN,
             actor_loss: f32::NAN,
-            task_type_after: slot.task_type,
+            task_type_after: proposal.task_type,
         };
         if slot.phase == Phase::Test {
             let acl = self.acl.as_mut().ok_or_else(no_curriculum)?;
-            record.dd_loss = acl.record(&slot.task, success)?;
+            record.dd_loss = acl.record(&proposal.task, success)?;
             self.test_records.push(record);
             if self.tests_to_start > 0 || self.test_under_way() {
                 return Ok(Vec::new());
@@ -706,7 +705,7 @@ impl Trial {
             &mut self.replay_rng,
         )?;
         if let Some(acl) = &mut self.acl {
-            record.dd_loss = acl.record(&slot.task, success)?;
+            record.dd_loss = acl.record(&proposal.task, success)?;
         }
         self.episodes_done += 1;
         record.episode = self.episodes_done;
@@ -755,16 +754,7 @@ impl Trial {
                     .act(self.envs.env(0), &obs)
                     .map_err(RunError::Invalid)?;
                 let step = self.envs.env_mut(0).step(action);
-                let next_critic_obs = self.critic_obs(0, &step.obs);
-                self.learner.observe(&next_critic_obs);
-                let terminal = step.end.is_some_and(|e| e.reason != EndReason::Timeout);
-                self.replay.push(
-                    &critic_obs,
-                    &action,
-                    step.reward,
-                    &next_critic_obs,
-                    terminal,
-                );
+                let (next_critic_obs, terminal) = self.store(0, &critic_obs, &action, &step);
                 flown.push((
                     critic_obs,
                     action,
