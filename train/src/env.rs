@@ -448,14 +448,12 @@ impl LandingEnv {
     fn observe(&mut self) {
         let (w, h) = self.frame.dimensions();
         let partial = self.params.partial_frames && self.camera.renders_regions();
-        // With nothing to track, the LVS reads no pixel before the acquisition.
-        match self.lvs.region_to_process(w, h) {
-            _ if !partial => self.camera.render(&self.world, &mut self.frame),
-            Some(region) => self
-                .camera
-                .render_region(&self.world, &mut self.frame, region),
-            None => {}
-        }
+        if !partial {
+            self.camera.render(&self.world, &mut self.frame);
+        } else if let Some(region) = self.lvs.region_to_process(w, h) {
+            self.camera
+                .render_region(&self.world, &mut self.frame, region);
+        } // else nothing to track: the LVS reads no pixel before the acquisition.
         self.frame_complete = !partial;
         self.lvs_output = self.lvs.process(&self.frame);
         if self.lvs.acquisition_due()
