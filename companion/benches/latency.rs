@@ -20,7 +20,6 @@ use std::time::Instant;
 
 use companion::control::ControlStep;
 use companion::offboard::velocity_setpoint;
-use companion::policy::Policy;
 use companion::supervisor::VelocityLimits;
 use image::GrayImage;
 use lvs::detect::testframes::{self, Camera, Draw};
@@ -31,6 +30,7 @@ use lvs::track::VehicleState;
 use lvs::{DetectorParams, LandingVisionSystem, MarkerTemplate};
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MAVLinkV2MessageRaw, MavHeader};
+use policy::Policy;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

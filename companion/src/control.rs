@@ -8,7 +8,7 @@ use lvs::layout::Observer;
 use lvs::track::{Pinhole, VehicleState};
 use lvs::{Detection, LandingVisionSystem, LvsOutput};
 
-use crate::policy::{Contract, Policy, PolicyError};
+use policy::{Contract, Policy, PolicyError};
 
 /// What one period produced.
 #[derive(Debug)]

@@ -29,11 +29,11 @@ use crate::camera::{CameraFrame, CameraSource};
 use crate::control::ControlStep;
 use crate::link::{Link, LinkCounts, LinkError, Px4Mode, Telemetry, Tlog};
 use crate::offboard::{velocity_setpoint, Offboard};
-use crate::policy::{Contract, Policy};
 use crate::supervisor::{
     AbortAction, Cadence, Decision, FlightConfig, Inputs, PolicyAction, PolicyOutput, Stop,
     Supervisor,
 };
+use policy::{Contract, Policy};
 
 /// `companion [fly flags]`: the landing flight.
 #[derive(Debug, Clone, clap::Args)]

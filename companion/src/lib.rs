@@ -1,11 +1,11 @@
-//! The companion computer's library: what the flight binary and the training tools share.
+//! The companion computer's library: the flight binary's parts.
 //!
 //! A core plus parts, as MAVSDK: [`link`] owns the MAVLink connection ([`address`]), the
 //! heartbeat watchdog, commands and the telemetry cache; [`offboard`] streams setpoints through
-//! it. [`camera`] brings frames in (from a
-//! Linux camera through [`v4l2`]); [`policy`] runs the ONNX actor; [`control`] is one period
-//! from frame to velocity; [`supervisor`] holds the flight's thresholds and decides each period
-//! without I/O; [`flight`] is the state machine of the flight binary.
+//! it. [`camera`] brings frames in (from a Linux camera through [`v4l2`]); [`control`] is one
+//! period from frame to velocity, the ONNX actor run by the `policy` crate; [`supervisor`] holds
+//! the flight's thresholds and decides each period without I/O; [`flight`] is the state machine
+//! of the flight binary.
 
 pub mod address;
 pub mod camera;
@@ -13,7 +13,6 @@ pub mod control;
 pub mod flight;
 pub mod link;
 pub mod offboard;
-pub mod policy;
 pub mod supervisor;
 pub mod v4l2;
 pub mod worker;

@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::Context;
-use companion::policy::{Policy, ACTION_FRAME, INPUT_NAME, OUTPUT_NAME};
+use policy::{Policy, ACTION_FRAME, INPUT_NAME, OUTPUT_NAME};
 
 use clap::{Parser, Subcommand};
 use lvs::marker::MARKER_SIDE_M;

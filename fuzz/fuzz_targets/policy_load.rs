@@ -4,8 +4,8 @@
 
 use std::path::Path;
 
-use companion::policy::Policy;
 use libfuzzer_sys::fuzz_target;
+use policy::Policy;
 
 fuzz_target!(|data: &[u8]| {
     if let Ok(policy) = Policy::from_bytes(data, Path::new("fuzz.onnx")) {

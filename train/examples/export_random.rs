@@ -12,7 +12,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use lvs::layout::ObservationLayout;
-use train::onnx::{export, Activation, Mlp};
+use policy::onnx::{export, Activation, Mlp};
 
 #[derive(Debug, Parser)]
 #[command(about = "Write a seeded random actor as an ONNX policy file (for smoke tests)")]

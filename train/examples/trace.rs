@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::Parser;
-use companion::policy::Policy;
+use policy::Policy;
 use sitl::world::Scenario;
 use train::baseline::PidParams;
 use train::env::{EnvParams, LandingEnv};

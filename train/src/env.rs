@@ -15,7 +15,7 @@
 
 use std::collections::BTreeMap;
 
-use companion::policy::Contract;
+use policy::Contract;
 use image::GrayImage;
 use lvs::layout::{ObservationLayout, Observer};
 use lvs::state::{StateParams, STATE_LEN};

@@ -63,7 +63,7 @@ impl Pilot for PidPilot {
 }
 
 /// An exported policy as a pilot, run by the companion's runtime (tract): the deployed artifact.
-pub struct PolicyPilot(pub companion::policy::Policy);
+pub struct PolicyPilot(pub policy::Policy);
 
 impl Pilot for PolicyPilot {
     fn reset(&mut self) {}

@@ -2,12 +2,14 @@
 //! update schedule shared by both (the paper's "10 iterations of 5 updates each time the UAV
 //! lands", mini-batches from the replay buffer), and `Learner`, an enum over TD3 and SAC.
 
+use crate::nets::{dense, ExportLayerError};
 use crate::normalize::ObsNormalizer;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::sac::{Sac, SacConfig};
 use crate::td3::{Td3, Td3Config};
 use candle_core::Device;
 use candle_nn::{Linear, VarMap};
+use policy::onnx::{Activation, Mlp};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -271,15 +273,14 @@ impl Learner {
 
     /// The deployed policy as an exportable network on raw observations: ReLU hidden layers,
     /// tanh output, the normalisation folded into the first layer.
-    pub fn policy_mlp(&self) -> Result<crate::onnx::Mlp, crate::onnx::ExportError> {
-        use crate::onnx::{Activation, Dense};
+    pub fn policy_mlp(&self) -> Result<Mlp, ExportLayerError> {
         let layers = self.policy_layers();
         let last = layers.len().saturating_sub(1);
         let layers = layers
             .iter()
             .enumerate()
             .map(|(i, l)| {
-                Dense::from_candle(
+                dense(
                     l,
                     if i == last {
                         Activation::Tanh
@@ -289,7 +290,7 @@ impl Learner {
                 )
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let mut mlp = crate::onnx::Mlp { layers };
+        let mut mlp = Mlp { layers };
         if let (Some(n), Some(first)) = (&self.normalizer, mlp.layers.first_mut()) {
             n.fold_into(first);
         }

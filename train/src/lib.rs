@@ -5,7 +5,8 @@
 //!   [`vec_env`]: N of them stepped as one batch over several threads.
 //! - [`baseline`]: the classical PID controller on the marker's image position.
 //! - [`evaluate`]: seeded trials and the paper's Tables 3 and 4; [`plots`]: its figures.
-//! - [`onnx`]: the actor's ONNX export.
+//! - the actor is exported by the `policy` crate (`policy::onnx`); [`nets`] gives it the
+//!   learners' layers.
 //! - [`td3`], [`sac`]: the learners, sharing [`replay`], [`nets`] and [`learner`] (the
 //!   update schedule); [`land_acl`]: the curriculum and its difficulty discriminator.
 //! - [`run`]: one training trial; [`report`]: metrics.csv and the training plots.
@@ -17,7 +18,6 @@ pub mod land_acl;
 pub mod learner;
 pub mod nets;
 pub mod normalize;
-pub mod onnx;
 pub mod plots;
 pub mod replay;
 pub mod report;

@@ -5,6 +5,7 @@
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{Linear, Module, VarMap};
+use policy::onnx::{Activation, Dense};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -155,9 +156,32 @@ pub fn first_row(t: &Tensor) -> candle_core::Result<Vec<f32>> {
     t.to_dtype(DType::F32)?.squeeze(0)?.to_vec1::<f32>()
 }
 
+/// Why a candle layer could not become an exportable one.
+#[derive(Debug, thiserror::Error)]
+pub enum ExportLayerError {
+    #[error("reading a candle tensor: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Layer(#[from] policy::onnx::ExportError),
+}
+
+/// The exportable layer of a candle `Linear` (weight `[out, in]`, optional bias `[out]`; a
+/// missing bias becomes zeros) followed by `activation`.
+pub fn dense(linear: &Linear, activation: Activation) -> Result<Dense, ExportLayerError> {
+    let weight = linear.weight().to_dtype(DType::F32)?;
+    let (n_out, n_in) = weight.dims2()?;
+    let weight = weight.flatten_all()?.to_vec1::<f32>()?;
+    let bias = match linear.bias() {
+        Some(b) => b.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?,
+        None => vec![0.0; n_out],
+    };
+    Ok(Dense::new(weight, bias, n_in, n_out, activation)?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use policy::onnx::Mlp;
     use rand::SeedableRng;
 
     #[test]
@@ -190,5 +214,31 @@ mod tests {
         assert!((after - (0.25 * src + 0.75 * before)).abs() < 1e-6);
         c.copy_from(&a).unwrap();
         assert_eq!(ya, first_row(&c.forward(&x).unwrap()).unwrap());
+    }
+
+    #[test]
+    fn dense_matches_candles_own_forward() {
+        let mlp = Mlp::seeded(&[5, 4], Activation::Identity, Activation::Identity, 3);
+        let l = &mlp.layers[0];
+        let dev = Device::Cpu;
+        let weight = Tensor::from_vec(l.weight.clone(), (l.n_out, l.n_in), &dev).unwrap();
+        let bias = Tensor::from_vec(l.bias.clone(), l.n_out, &dev).unwrap();
+        let linear = candle_nn::Linear::new(weight, Some(bias));
+        let layer = dense(&linear, Activation::Identity).unwrap();
+        assert_eq!(layer, *l);
+        let obs = [0.3f32, -1.2, 0.7, 2.0, -0.1];
+        let x = Tensor::from_vec(obs.to_vec(), (1, 5), &dev).unwrap();
+        let candle_out = linear.forward(&x).unwrap().flatten_all().unwrap();
+        let candle_out = candle_out.to_vec1::<f32>().unwrap();
+        let ours = Mlp {
+            layers: vec![layer],
+        }
+        .forward(&obs);
+        for (a, b) in candle_out.iter().zip(&ours) {
+            assert!((a - b).abs() <= 1e-5, "{candle_out:?} vs {ours:?}");
+        }
+        let no_bias = candle_nn::Linear::new(linear.weight().clone(), None);
+        let unbiased = dense(&no_bias, Activation::Relu).unwrap();
+        assert_eq!(unbiased.bias, vec![0.0; 4]);
     }
 }

@@ -12,7 +12,7 @@
 
 use candle_core::{Device, Tensor};
 
-use crate::onnx::Dense;
+use policy::onnx::Dense;
 
 /// The smallest standard deviation divided by: a value that has barely varied yet is not
 /// blown up.
@@ -99,7 +99,7 @@ impl ObsNormalizer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::onnx::Activation;
+    use policy::onnx::Activation;
 
     #[test]
     fn statistics_are_the_samples_and_folding_keeps_the_layers_output() {

@@ -113,8 +113,8 @@ fn a_trained_policy_exports_and_flies_the_same_through_the_companion_runtime() {
         .into_iter()
         .collect();
     let contract = config.env.contract(provenance);
-    train::onnx::export(&trial.learner().policy_mlp().unwrap(), &contract, &path).unwrap();
-    let policy = companion::policy::Policy::load(&path).unwrap();
+    policy::onnx::export(&trial.learner().policy_mlp().unwrap(), &contract, &path).unwrap();
+    let policy = policy::Policy::load(&path).unwrap();
     assert_eq!(policy.contract(), &contract);
     let mlp = trial.learner().policy_mlp().unwrap();
     for k in 0..5 {

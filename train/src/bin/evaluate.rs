@@ -9,8 +9,8 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context};
 use clap::{Parser, ValueEnum};
-use companion::policy::Policy;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use policy::Policy;
 use sitl::world::Scenario;
 use train::baseline::PidParams;
 use train::env::EnvParams;

@@ -203,7 +203,7 @@ fn git_commit() -> Option<String> {
 /// What a finished trial hands back.
 struct TrialResult {
     index: usize,
-    policy: train::onnx::Mlp,
+    policy: policy::onnx::Mlp,
 }
 
 fn main() {
@@ -411,7 +411,7 @@ fn run() -> Result<()> {
     }
     let contract = config.env.contract(provenance);
     let policy_path = out.join("policy.onnx");
-    train::onnx::export(&policy.policy, &contract, &policy_path)
+    policy::onnx::export(&policy.policy, &contract, &policy_path)
         .with_context(|| format!("cannot write {}", policy_path.display()))?;
     report::plot_learning_curve(&out.join("learning_curve.png"), &rows, config.trials)?;
     report::plot_dd_loss(&out.join("dd_loss.png"), &rows, config.trials)?;

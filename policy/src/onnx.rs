@@ -1,6 +1,6 @@
 //! ONNX export of the actor: a plain MLP description ([`Mlp`], [`Dense`]) that the learners fill
-//! from their candle layers, a reference forward pass in plain Rust, and [`export`], which writes
-//! the policy file the companion loads with `companion::policy::Policy::load`.
+//! from their layers, a reference forward pass in plain Rust, and [`export`], which writes the
+//! policy file the companion loads with [`crate::Policy::load`].
 //!
 //! The file: ONNX IR version 8, opset 17, producer "train"; graph input `obs` `[batch, n]` float
 //! (`batch` symbolic, `n` the contract's layout length), output `action` `[batch, 3]` float; one
@@ -10,7 +10,7 @@
 
 use std::path::{Path, PathBuf};
 
-use companion::policy::{Contract, ACTION_LEN, INPUT_NAME, OUTPUT_NAME};
+use crate::{Contract, ACTION_LEN, INPUT_NAME, OUTPUT_NAME};
 use prost::Message;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -75,8 +75,6 @@ pub enum ExportError {
     Layer { layer: usize, reason: String },
     #[error("network shape: {0}")]
     Shape(String),
-    #[error("reading a candle tensor: {0}")]
-    Candle(#[from] candle_core::Error),
     #[error("cannot write {}: {source}", .path.display())]
     Io {
         path: PathBuf,
@@ -85,20 +83,15 @@ pub enum ExportError {
 }
 
 impl Dense {
-    /// The layer of a candle `Linear` (weight `[out, in]`, optional bias `[out]`; a missing bias
-    /// becomes zeros) followed by `activation`.
-    pub fn from_candle(
-        linear: &candle_nn::Linear,
+    /// A layer from its row-major `[n_out][n_in]` weight (the layout of candle's and PyTorch's
+    /// `Linear`) and its `n_out` biases, followed by `activation`; checked like an exported one.
+    pub fn new(
+        weight: Vec<f32>,
+        bias: Vec<f32>,
+        n_in: usize,
+        n_out: usize,
         activation: Activation,
     ) -> Result<Dense, ExportError> {
-        let f32_ = candle_core::DType::F32;
-        let weight = linear.weight().to_dtype(f32_)?;
-        let (n_out, n_in) = weight.dims2()?;
-        let weight = weight.flatten_all()?.to_vec1::<f32>()?;
-        let bias = match linear.bias() {
-            Some(b) => b.to_dtype(f32_)?.flatten_all()?.to_vec1::<f32>()?,
-            None => vec![0.0; n_out],
-        };
         let dense = Dense {
             weight,
             bias,
@@ -382,34 +375,6 @@ fn float_attr(name: &str, f: f32) -> pb::AttributeProto {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{Device, Tensor};
-    use candle_nn::Module;
-
-    #[test]
-    fn from_candle_matches_candles_own_forward() {
-        let mlp = Mlp::seeded(&[5, 4], Activation::Identity, Activation::Identity, 3);
-        let l = &mlp.layers[0];
-        let dev = Device::Cpu;
-        let weight = Tensor::from_vec(l.weight.clone(), (l.n_out, l.n_in), &dev).unwrap();
-        let bias = Tensor::from_vec(l.bias.clone(), l.n_out, &dev).unwrap();
-        let linear = candle_nn::Linear::new(weight, Some(bias));
-        let dense = Dense::from_candle(&linear, Activation::Identity).unwrap();
-        assert_eq!(dense, *l);
-        let obs = [0.3f32, -1.2, 0.7, 2.0, -0.1];
-        let x = Tensor::from_vec(obs.to_vec(), (1, 5), &dev).unwrap();
-        let candle_out = linear.forward(&x).unwrap().flatten_all().unwrap();
-        let candle_out = candle_out.to_vec1::<f32>().unwrap();
-        let ours = Mlp {
-            layers: vec![dense],
-        }
-        .forward(&obs);
-        for (a, b) in candle_out.iter().zip(&ours) {
-            assert!((a - b).abs() <= 1e-5, "{candle_out:?} vs {ours:?}");
-        }
-        let no_bias = candle_nn::Linear::new(linear.weight().clone(), None);
-        let dense = Dense::from_candle(&no_bias, Activation::Relu).unwrap();
-        assert_eq!(dense.bias, vec![0.0; 4]);
-    }
 
     #[test]
     fn malformed_networks_are_refused() {

@@ -1,20 +1,19 @@
 //! Latency of one `Policy::act` (tract, model optimised once at load) on one core, for the
 //! paper-sized actor (9 -> 64 -> 64 -> 3) and a 256-wide one (9 -> 256 -> 256 -> 3), both
-//! exported by `train::onnx::export` and loaded from disk as the flight loads them. Prints the
+//! exported by `policy::onnx::export` and loaded from disk as the flight loads them. Prints the
 //! median, p90, p99 and max over many calls after a warm-up.
 //!
-//! `cargo bench -p train --bench policy`
+//! `cargo bench -p policy --bench policy`
 
 use std::collections::BTreeMap;
 use std::hint::black_box;
 use std::time::Instant;
 
-use companion::policy::Policy;
 use lvs::layout::ObservationLayout;
+use policy::onnx::{export, Activation, Mlp};
+use policy::{Contract, Policy};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use train::env::EnvParams;
-use train::onnx::{export, Activation, Mlp};
 
 const WARM_UP_CALLS: usize = 2_000;
 const CALLS: usize = 50_000;
@@ -23,11 +22,17 @@ fn main() {
     let dir = std::env::temp_dir().join(format!("policy-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     let layout = ObservationLayout::Lvs9;
-    let contract = EnvParams {
+    // The training env's defaults (`train::env::EnvParams`).
+    let contract = Contract {
         layout,
-        ..EnvParams::default()
-    }
-    .contract(BTreeMap::new());
+        action_scale_m_s: [2.0, 2.0, 1.0],
+        control_rate_hz: 10.0,
+        camera_width_px: 640,
+        camera_height_px: 480,
+        camera_fov_deg: 120.0,
+        marker_side_m: lvs::marker::MARKER_SIDE_M,
+        provenance: BTreeMap::new(),
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let inputs: Vec<Vec<f32>> = (0..1024)
         .map(|_| {

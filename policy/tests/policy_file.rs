@@ -1,35 +1,37 @@
 //! The exported policy file through the companion's runtime: tract's actions equal the plain
-//! Rust reference and candle's forward pass, the contract survives the file, and broken files
-//! are refused with the right error.
+//! Rust reference forward pass (which `train` checks against candle's), the contract survives
+//! the file, and broken files are refused with the right error.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use candle_core::{Device, Tensor};
-use candle_nn::Module;
-use companion::policy::{Contract, Policy, PolicyError};
 use lvs::layout::ObservationLayout;
+use policy::onnx::{export, to_onnx_bytes, Activation, Mlp};
+use policy::{Contract, Policy, PolicyError};
 use prost::Message;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tract_onnx::pb;
-use train::env::EnvParams;
-use train::onnx::{export, to_onnx_bytes, Activation, Dense, Mlp};
 
-/// The contract training writes (the env's defaults) for `layout`.
+/// The contract training writes (its env's defaults) for `layout`.
 fn contract(layout: ObservationLayout) -> Contract {
-    EnvParams {
+    Contract {
         layout,
-        ..EnvParams::default()
+        action_scale_m_s: [2.0, 2.0, 1.0],
+        control_rate_hz: 10.0,
+        camera_width_px: 640,
+        camera_height_px: 480,
+        camera_fov_deg: 120.0,
+        marker_side_m: lvs::marker::MARKER_SIDE_M,
+        provenance: BTreeMap::from([
+            ("algo".into(), "random".into()),
+            ("seed".into(), "11".into()),
+            (
+                "command".into(),
+                "cargo test -p policy --test policy_file".into(),
+            ),
+        ]),
     }
-    .contract(BTreeMap::from([
-        ("algo".into(), "random".into()),
-        ("seed".into(), "11".into()),
-        (
-            "command".into(),
-            "cargo test -p train --test policy_file".into(),
-        ),
-    ]))
 }
 
 fn actor(n_obs: usize, hidden: usize, seed: u64) -> Mlp {
@@ -45,7 +47,7 @@ struct TempDir(PathBuf);
 
 impl TempDir {
     fn new(name: &str) -> Self {
-        let dir = std::env::temp_dir().join(format!("train-{name}-{}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("policy-{name}-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         Self(dir)
     }
@@ -60,29 +62,6 @@ impl Drop for TempDir {
     }
 }
 
-/// The same network as candle layers, run by candle.
-fn candle_forward(mlp: &Mlp, obs: &[f32]) -> Vec<f32> {
-    let dev = Device::Cpu;
-    let mut x = Tensor::from_vec(obs.to_vec(), (1, obs.len()), &dev).unwrap();
-    for layer in &mlp.layers {
-        let w = Tensor::from_vec(layer.weight.clone(), (layer.n_out, layer.n_in), &dev).unwrap();
-        let b = Tensor::from_vec(layer.bias.clone(), layer.n_out, &dev).unwrap();
-        let linear = candle_nn::Linear::new(w, Some(b));
-        assert_eq!(
-            &Dense::from_candle(&linear, layer.activation).unwrap(),
-            layer
-        );
-        x = linear.forward(&x).unwrap();
-        x = match layer.activation {
-            Activation::Relu => x.relu().unwrap(),
-            Activation::Tanh => x.tanh().unwrap(),
-            Activation::LeakyRelu(s) => candle_nn::ops::leaky_relu(&x, s.into()).unwrap(),
-            Activation::Identity => x,
-        };
-    }
-    x.flatten_all().unwrap().to_vec1().unwrap()
-}
-
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
     a.iter()
@@ -92,7 +71,7 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 }
 
 #[test]
-fn tract_matches_the_reference_and_candle_on_50_seeded_inputs() {
+fn tract_matches_the_reference_on_50_seeded_inputs() {
     let dir = TempDir::new("match");
     for (layout, hidden, seed) in [
         (ObservationLayout::Lvs9, 64, 1),
@@ -106,23 +85,18 @@ fn tract_matches_the_reference_and_candle_on_50_seeded_inputs() {
         let policy = Policy::load(&path).unwrap();
         assert_eq!(policy.contract(), &contract(layout));
         let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
-        let (mut worst_ref, mut worst_candle) = (0.0f32, 0.0f32);
+        let mut worst_ref = 0.0f32;
         let mut saturated = 0;
         for _ in 0..50 {
             let obs: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..3.0)).collect();
             let action = policy.act(&obs).unwrap();
             let reference = mlp.forward(&obs);
             worst_ref = worst_ref.max(max_abs_diff(&action, &reference));
-            worst_candle = worst_candle.max(max_abs_diff(&action, &candle_forward(&mlp, &obs)));
             saturated += action.iter().filter(|a| a.abs() > 0.999).count();
         }
         assert!(
             worst_ref <= 1e-5,
             "{path:?}: tract vs reference {worst_ref}"
-        );
-        assert!(
-            worst_candle <= 1e-5,
-            "{path:?}: tract vs candle {worst_candle}"
         );
         assert!(saturated < 50, "the inputs should not saturate every tanh");
     }
@@ -143,7 +117,6 @@ fn a_leaky_relu_network_with_identity_output_exports_too() {
     let obs = [-2.0, 0.5, 1.0, -0.3, 0.0, 0.9, -1.5, 2.5, 0.1];
     let action = policy.act(&obs).unwrap();
     assert!(max_abs_diff(&action, &mlp.forward(&obs)) <= 1e-5);
-    assert!(max_abs_diff(&action, &candle_forward(&mlp, &obs)) <= 1e-5);
 }
 
 #[test]

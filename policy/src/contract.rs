@@ -1,0 +1,280 @@
+//! The contract a policy file carries in its ONNX `metadata_props`.
+
+use std::collections::BTreeMap;
+use std::fmt::Display;
+use std::str::FromStr;
+
+use lvs::layout::ObservationLayout;
+
+use crate::{PolicyError, ACTION_FRAME};
+
+/// `metadata_props` keys of the contract.
+pub mod keys {
+    pub const LAYOUT: &str = "landing.layout";
+    pub const ACTION_SCALE_M_S: &str = "landing.action_scale_m_s";
+    pub const ACTION_FRAME: &str = "landing.action_frame";
+    pub const CONTROL_RATE_HZ: &str = "landing.control_rate_hz";
+    pub const CAMERA_WIDTH_PX: &str = "landing.camera_width_px";
+    pub const CAMERA_HEIGHT_PX: &str = "landing.camera_height_px";
+    pub const CAMERA_FOV_DEG: &str = "landing.camera_fov_deg";
+    pub const MARKER_SIDE_M: &str = "landing.marker_side_m";
+    /// Prefix of every provenance entry (`provenance.algo`, `provenance.seed`, ...).
+    pub const PROVENANCE_PREFIX: &str = "provenance.";
+}
+
+/// What a policy file promises and assumes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Contract {
+    /// The observation the network reads, in order (`landing.layout`).
+    pub layout: ObservationLayout,
+    /// Velocity per unit action, m/s, for (north, east, down) (`landing.action_scale_m_s`, e.g.
+    /// "2,2,1"): the PX4 velocity limits the actor was trained under.
+    pub action_scale_m_s: [f32; 3],
+    /// Actions per second the policy was trained at (`landing.control_rate_hz`).
+    pub control_rate_hz: f64,
+    /// Camera image width the LVS state was computed from, pixels (`landing.camera_width_px`).
+    pub camera_width_px: u32,
+    /// Camera image height, pixels (`landing.camera_height_px`).
+    pub camera_height_px: u32,
+    /// Camera horizontal field of view, degrees (`landing.camera_fov_deg`).
+    pub camera_fov_deg: f64,
+    /// Side of the printed marker, metres (`landing.marker_side_m`).
+    pub marker_side_m: f64,
+    /// How the policy was made: algo, seed, episodes, preset, command, git commit...
+    /// (`provenance.<key>`).
+    pub provenance: BTreeMap<String, String>,
+}
+
+impl Contract {
+    /// The contract as ONNX `metadata_props` entries (key, value), in a fixed order.
+    pub fn to_metadata(&self) -> Vec<(String, String)> {
+        let s = self.action_scale_m_s;
+        let mut out = vec![
+            (keys::LAYOUT, self.layout.name().to_string()),
+            (
+                keys::ACTION_SCALE_M_S,
+                format!("{},{},{}", s[0], s[1], s[2]),
+            ),
+            (keys::ACTION_FRAME, ACTION_FRAME.to_string()),
+            (keys::CONTROL_RATE_HZ, self.control_rate_hz.to_string()),
+            (keys::CAMERA_WIDTH_PX, self.camera_width_px.to_string()),
+            (keys::CAMERA_HEIGHT_PX, self.camera_height_px.to_string()),
+            (keys::CAMERA_FOV_DEG, self.camera_fov_deg.to_string()),
+            (keys::MARKER_SIDE_M, self.marker_side_m.to_string()),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect::<Vec<_>>();
+        out.extend(
+            self.provenance
+                .iter()
+                .map(|(k, v)| (format!("{}{k}", keys::PROVENANCE_PREFIX), v.clone())),
+        );
+        out
+    }
+
+    /// Reads a contract from `metadata_props` entries. Unknown keys are ignored; a missing or
+    /// unparseable contract key is a [`PolicyError::Metadata`] naming it.
+    pub fn from_metadata(entries: &[(String, String)]) -> Result<Contract, PolicyError> {
+        let get = |key: &str| -> Result<&str, PolicyError> {
+            entries
+                .iter()
+                .find(|(k, _)| k == key)
+                .map(|(_, v)| v.trim())
+                .ok_or_else(|| PolicyError::metadata(key, "missing"))
+        };
+        let layout_name = get(keys::LAYOUT)?;
+        let layout = ObservationLayout::from_name(layout_name).ok_or_else(|| {
+            let known: Vec<_> = ObservationLayout::ALL.iter().map(|l| l.name()).collect();
+            PolicyError::metadata(
+                keys::LAYOUT,
+                format!(
+                    "unknown layout {layout_name:?} (known: {})",
+                    known.join(", ")
+                ),
+            )
+        })?;
+        let frame = get(keys::ACTION_FRAME)?;
+        if frame != ACTION_FRAME {
+            return Err(PolicyError::metadata(
+                keys::ACTION_FRAME,
+                format!("unsupported frame {frame:?} (only {ACTION_FRAME:?})"),
+            ));
+        }
+        let scale_text = get(keys::ACTION_SCALE_M_S)?;
+        let scale: Vec<f32> = scale_text
+            .split(',')
+            .map(|v| v.trim().parse::<f32>())
+            .collect::<Result<_, _>>()
+            .map_err(|e| {
+                PolicyError::metadata(keys::ACTION_SCALE_M_S, format!("{scale_text:?}: {e}"))
+            })?;
+        let action_scale_m_s: [f32; 3] = scale.as_slice().try_into().map_err(|_| {
+            PolicyError::metadata(
+                keys::ACTION_SCALE_M_S,
+                format!("{scale_text:?}: expected 3 comma-separated values"),
+            )
+        })?;
+        if !action_scale_m_s.iter().all(|v| v.is_finite() && *v > 0.0) {
+            return Err(PolicyError::metadata(
+                keys::ACTION_SCALE_M_S,
+                format!("{scale_text:?}: every scale must be finite and > 0"),
+            ));
+        }
+        let positive = |key: &str| -> Result<f64, PolicyError> {
+            let v: f64 = parse(key, get(key)?)?;
+            if v.is_finite() && v > 0.0 {
+                Ok(v)
+            } else {
+                Err(PolicyError::metadata(
+                    key,
+                    format!("{v} must be finite and > 0"),
+                ))
+            }
+        };
+        let pixels = |key: &str| -> Result<u32, PolicyError> {
+            match parse::<u32>(key, get(key)?)? {
+                0 => Err(PolicyError::metadata(key, "must be > 0")),
+                v => Ok(v),
+            }
+        };
+        let camera_fov_deg = positive(keys::CAMERA_FOV_DEG)?;
+        if camera_fov_deg >= 180.0 {
+            return Err(PolicyError::metadata(
+                keys::CAMERA_FOV_DEG,
+                format!("{camera_fov_deg} must be < 180"),
+            ));
+        }
+        let provenance = entries
+            .iter()
+            .filter_map(|(k, v)| {
+                k.strip_prefix(keys::PROVENANCE_PREFIX)
+                    .map(|k| (k.to_string(), v.clone()))
+            })
+            .collect();
+        Ok(Contract {
+            layout,
+            action_scale_m_s,
+            control_rate_hz: positive(keys::CONTROL_RATE_HZ)?,
+            camera_width_px: pixels(keys::CAMERA_WIDTH_PX)?,
+            camera_height_px: pixels(keys::CAMERA_HEIGHT_PX)?,
+            camera_fov_deg,
+            marker_side_m: positive(keys::MARKER_SIDE_M)?,
+            provenance,
+        })
+    }
+
+    /// The velocity command for an action: each component clamped to [-1, 1] (the tanh range)
+    /// and multiplied by `action_scale_m_s`. The action's components are (north, east, down) in
+    /// local NED, so the result is a local-NED velocity in m/s (down positive), ready for
+    /// SET_POSITION_TARGET_LOCAL_NED. A NaN component stays NaN: check [`Policy::act`]'s result.
+    pub fn velocity_ned_m_s(&self, action: [f32; 3]) -> [f32; 3] {
+        std::array::from_fn(|i| action[i].clamp(-1.0, 1.0) * self.action_scale_m_s[i])
+    }
+}
+
+fn parse<T: FromStr>(key: &str, text: &str) -> Result<T, PolicyError>
+where
+    T::Err: Display,
+{
+    text.parse()
+        .map_err(|e| PolicyError::metadata(key, format!("{text:?}: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn contract() -> Contract {
+        Contract {
+            layout: ObservationLayout::Lvs9AltVel,
+            action_scale_m_s: [2.0, 2.0, 1.0],
+            control_rate_hz: 30.0,
+            camera_width_px: 320,
+            camera_height_px: 240,
+            camera_fov_deg: 120.0,
+            marker_side_m: 0.6,
+            provenance: BTreeMap::from([
+                ("algo".to_string(), "td3".to_string()),
+                ("seed".to_string(), "7".to_string()),
+            ]),
+        }
+    }
+
+    #[test]
+    fn contract_round_trips_through_metadata() {
+        let c = contract();
+        let meta = c.to_metadata();
+        assert!(meta.contains(&("landing.action_scale_m_s".into(), "2,2,1".into())));
+        assert!(meta.contains(&("landing.layout".into(), "lvs9_alt_vel".into())));
+        assert!(meta.contains(&("landing.action_frame".into(), "local_ned".into())));
+        assert!(meta.contains(&("provenance.algo".into(), "td3".into())));
+        assert_eq!(Contract::from_metadata(&meta).unwrap(), c);
+        let odd = Contract {
+            action_scale_m_s: [0.1, 1.0 / 3.0, 2.5e-3],
+            control_rate_hz: 1.0 / 7.0,
+            camera_fov_deg: 87.123456789,
+            marker_side_m: 0.3,
+            ..c
+        };
+        assert_eq!(Contract::from_metadata(&odd.to_metadata()).unwrap(), odd);
+    }
+
+    #[test]
+    fn every_missing_or_bad_key_is_named() {
+        let meta = contract().to_metadata();
+        for key in meta.iter().map(|(k, _)| k.clone()) {
+            if key.starts_with(keys::PROVENANCE_PREFIX) {
+                continue;
+            }
+            let without: Vec<_> = meta.iter().filter(|(k, _)| *k != key).cloned().collect();
+            match Contract::from_metadata(&without) {
+                Err(PolicyError::Metadata { key: k, reason, .. }) => {
+                    assert_eq!(k, key);
+                    assert_eq!(reason, "missing");
+                }
+                other => panic!("{key}: {other:?}"),
+            }
+        }
+        let bad = [
+            (keys::LAYOUT, "lvs10"),
+            (keys::ACTION_SCALE_M_S, "2,2"),
+            (keys::ACTION_SCALE_M_S, "2,x,1"),
+            (keys::ACTION_SCALE_M_S, "2,-2,1"),
+            (keys::ACTION_FRAME, "body_frd"),
+            (keys::CONTROL_RATE_HZ, "fast"),
+            (keys::CONTROL_RATE_HZ, "0"),
+            (keys::CAMERA_WIDTH_PX, "-320"),
+            (keys::CAMERA_HEIGHT_PX, "0"),
+            (keys::CAMERA_FOV_DEG, "180"),
+            (keys::MARKER_SIDE_M, "NaN"),
+        ];
+        for (key, value) in bad {
+            let changed: Vec<_> = meta
+                .iter()
+                .map(|(k, v)| {
+                    let v = if k == key {
+                        value.to_string()
+                    } else {
+                        v.clone()
+                    };
+                    (k.clone(), v)
+                })
+                .collect();
+            match Contract::from_metadata(&changed) {
+                Err(e @ PolicyError::Metadata { .. }) => {
+                    let msg = e.to_string();
+                    assert!(msg.starts_with(&format!("metadata {key}: ")), "{msg}");
+                }
+                other => panic!("{key}={value}: {other:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn velocity_is_the_clamped_action_times_the_scale() {
+        let c = contract();
+        assert_eq!(c.velocity_ned_m_s([0.5, -0.25, 1.0]), [1.0, -0.5, 1.0]);
+        assert_eq!(c.velocity_ned_m_s([3.0, -7.0, -1.5]), [2.0, -2.0, -1.0]);
+    }
+}
