@@ -16,13 +16,17 @@ use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use lvs::track::VehicleState;
 use mavlink::dialects::common::*;
 use mavlink::error::MessageReadError;
 use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader, Message};
 use mavwire::datagram::decode;
+use mavwire::px4::{
+    self, unix_us, CustomMode, AUTOPILOT_COMPONENT_ID, FORCE_ARM_DISARM_MAGIC,
+    ONBOARD_COMPUTER_COMPONENT_ID,
+};
 use mavwire::signing::{Signer, SigningCounts, SigningKey, IFLAG_SIGNED};
 pub use mavwire::tlog::Tlog;
 use nalgebra::{UnitQuaternion, Vector3};
@@ -31,16 +35,10 @@ use thiserror::Error;
 
 use crate::address::{Connection, MavlinkAddress, UdpIn};
 
-/// MAV_COMP_ID_AUTOPILOT1.
-pub const AUTOPILOT_COMPONENT_ID: u8 = 1;
-/// MAV_COMP_ID_ONBOARD_COMPUTER.
-pub const ONBOARD_COMPUTER_COMPONENT_ID: u8 = 191;
 /// HEARTBEAT.base_mode bit: armed.
 const SAFETY_ARMED: u8 = 128;
 /// HEARTBEAT.base_mode bit: custom mode enabled (DO_SET_MODE param 1).
 const CUSTOM_MODE_ENABLED: f32 = 1.0;
-/// MAV_CMD_COMPONENT_ARM_DISARM param 2 that forces the action.
-const FORCE_MAGIC: f32 = 21196.0;
 /// The signing link id of what the companion sends (its only link).
 pub const SIGNING_LINK_ID: u8 = 0;
 
@@ -126,36 +124,38 @@ pub enum Px4Mode {
 
 impl Px4Mode {
     pub fn from_custom_mode(custom_mode: u32) -> Self {
-        let main = ((custom_mode >> 16) & 0xFF) as u8;
-        let sub = ((custom_mode >> 24) & 0xFF) as u8;
-        match (main, sub) {
-            (1, _) => Self::Manual,
-            (2, _) => Self::Altctl,
-            (3, _) => Self::Posctl,
-            (4, 2) => Self::Takeoff,
-            (4, 3) => Self::Hold,
-            (4, 4) => Self::Mission,
-            (4, 5) => Self::Return,
-            (4, 6) => Self::Land,
-            (6, _) => Self::Offboard,
+        use px4::{auto_sub_mode as sub, main_mode as main};
+        let mode = CustomMode::from_u32(custom_mode);
+        match (mode.main, mode.sub) {
+            (main::MANUAL, _) => Self::Manual,
+            (main::ALTCTL, _) => Self::Altctl,
+            (main::POSCTL, _) => Self::Posctl,
+            (main::AUTO, sub::TAKEOFF) => Self::Takeoff,
+            (main::AUTO, sub::LOITER) => Self::Hold,
+            (main::AUTO, sub::MISSION) => Self::Mission,
+            (main::AUTO, sub::RTL) => Self::Return,
+            (main::AUTO, sub::LAND) => Self::Land,
+            (main::OFFBOARD, _) => Self::Offboard,
             (main, sub) => Self::Other(main, sub),
         }
     }
 
-    /// (main, sub) for MAV_CMD_DO_SET_MODE.
-    pub fn main_sub(self) -> (u8, u8) {
-        match self {
-            Self::Manual => (1, 0),
-            Self::Altctl => (2, 0),
-            Self::Posctl => (3, 0),
-            Self::Takeoff => (4, 2),
-            Self::Hold => (4, 3),
-            Self::Mission => (4, 4),
-            Self::Return => (4, 5),
-            Self::Land => (4, 6),
-            Self::Offboard => (6, 0),
+    /// The custom mode MAV_CMD_DO_SET_MODE asks for.
+    pub fn custom_mode(self) -> CustomMode {
+        use px4::{auto_sub_mode as sub, main_mode as main};
+        let (main, sub) = match self {
+            Self::Manual => (main::MANUAL, 0),
+            Self::Altctl => (main::ALTCTL, 0),
+            Self::Posctl => (main::POSCTL, 0),
+            Self::Takeoff => (main::AUTO, sub::TAKEOFF),
+            Self::Hold => (main::AUTO, sub::LOITER),
+            Self::Mission => (main::AUTO, sub::MISSION),
+            Self::Return => (main::AUTO, sub::RTL),
+            Self::Land => (main::AUTO, sub::LAND),
+            Self::Offboard => (main::OFFBOARD, 0),
             Self::Other(main, sub) => (main, sub),
-        }
+        };
+        CustomMode { main, sub }
     }
 }
 
@@ -258,12 +258,6 @@ pub struct LinkCounts {
 /// Rate limit of the drop logs: the 1st, 2nd, 4th, 8th... drop of a kind is logged at info.
 fn worth_logging(count: u64) -> bool {
     count.is_power_of_two()
-}
-
-fn unix_us() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_micros() as u64)
 }
 
 #[derive(Default)]
@@ -824,7 +818,7 @@ impl Link {
 
     /// MAV_CMD_DO_SET_MODE to a PX4 mode.
     pub fn set_mode(&self, mode: Px4Mode) -> Result<(), LinkError> {
-        let (main, sub) = mode.main_sub();
+        let CustomMode { main, sub } = mode.custom_mode();
         tracing::info!(?mode, "requesting mode");
         self.command_accepted(
             MavCmd::MAV_CMD_DO_SET_MODE,
@@ -849,7 +843,7 @@ impl Link {
 
     /// Disarms; `force` also in the air (PX4's 21196).
     pub fn disarm(&self, force: bool) -> Result<(), LinkError> {
-        let p2 = if force { FORCE_MAGIC } else { 0.0 };
+        let p2 = if force { FORCE_ARM_DISARM_MAGIC } else { 0.0 };
         self.command_accepted(
             MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
             [0.0, p2, 0.0, 0.0, 0.0, 0.0, 0.0],
@@ -939,9 +933,7 @@ mod tests {
             Px4Mode::Return,
             Px4Mode::Offboard,
         ] {
-            let (main, sub) = mode.main_sub();
-            let custom = (u32::from(main) << 16) | (u32::from(sub) << 24);
-            assert_eq!(Px4Mode::from_custom_mode(custom), mode);
+            assert_eq!(Px4Mode::from_custom_mode(mode.custom_mode().to_u32()), mode);
         }
         assert_eq!(Px4Mode::from_custom_mode(0x0304_0000), Px4Mode::Hold);
         assert_eq!(Px4Mode::from_custom_mode(393_216), Px4Mode::Offboard);

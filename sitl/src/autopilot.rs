@@ -6,20 +6,11 @@ use mavlink::dialects::common::{
     MavFrame, MavResult, MavSeverity, PositionTargetTypemask as Mask,
     SET_POSITION_TARGET_LOCAL_NED_DATA,
 };
+use mavwire::px4::{auto_sub_mode as sub, main_mode as main, CustomMode};
 use nalgebra::{Rotation3, Vector3};
 
 use crate::params::{Param, Params};
 use crate::world::{Contact, TrajectorySetpoint, UavState, World};
-
-/// PX4 custom main modes (`px4_custom_mode.h`).
-const MAIN_POSCTL: u8 = 3;
-const MAIN_AUTO: u8 = 4;
-const MAIN_OFFBOARD: u8 = 6;
-/// PX4 AUTO sub modes.
-const SUB_TAKEOFF: u8 = 2;
-const SUB_LOITER: u8 = 3;
-const SUB_RTL: u8 = 5;
-const SUB_LAND: u8 = 6;
 
 /// The land detector reports landed after the gear has touched for this long, seconds.
 const LAND_DETECT_S: f64 = 0.5;
@@ -56,30 +47,30 @@ pub enum FlightMode {
 }
 
 impl FlightMode {
-    /// From PX4's (main, sub) custom mode; None for modes this stand-in does not fly.
-    pub fn from_px4(main: u8, sub: u8) -> Option<Self> {
-        match (main, sub) {
-            (MAIN_AUTO, SUB_LOITER) => Some(Self::Hold),
-            (MAIN_AUTO, SUB_TAKEOFF) => Some(Self::Takeoff),
-            (MAIN_AUTO, SUB_LAND) => Some(Self::Land),
-            (MAIN_AUTO, SUB_RTL) => Some(Self::Rtl),
-            (MAIN_OFFBOARD, _) => Some(Self::Offboard),
-            (MAIN_POSCTL, 0) => Some(Self::Posctl),
+    /// From PX4's custom mode; None for modes this stand-in does not fly.
+    pub fn from_px4(mode: CustomMode) -> Option<Self> {
+        match (mode.main, mode.sub) {
+            (main::AUTO, sub::LOITER) => Some(Self::Hold),
+            (main::AUTO, sub::TAKEOFF) => Some(Self::Takeoff),
+            (main::AUTO, sub::LAND) => Some(Self::Land),
+            (main::AUTO, sub::RTL) => Some(Self::Rtl),
+            (main::OFFBOARD, _) => Some(Self::Offboard),
+            (main::POSCTL, 0) => Some(Self::Posctl),
             _ => None,
         }
     }
 
-    /// HEARTBEAT.custom_mode: main << 16 | sub << 24.
-    pub fn custom_mode(self) -> u32 {
+    /// PX4's custom mode of this one (HEARTBEAT.custom_mode: `.to_u32()`).
+    pub fn custom_mode(self) -> CustomMode {
         let (main, sub) = match self {
-            Self::Hold => (MAIN_AUTO, SUB_LOITER),
-            Self::Takeoff => (MAIN_AUTO, SUB_TAKEOFF),
-            Self::Land => (MAIN_AUTO, SUB_LAND),
-            Self::Rtl => (MAIN_AUTO, SUB_RTL),
-            Self::Offboard => (MAIN_OFFBOARD, 0),
-            Self::Posctl => (MAIN_POSCTL, 0),
+            Self::Hold => (main::AUTO, sub::LOITER),
+            Self::Takeoff => (main::AUTO, sub::TAKEOFF),
+            Self::Land => (main::AUTO, sub::LAND),
+            Self::Rtl => (main::AUTO, sub::RTL),
+            Self::Offboard => (main::OFFBOARD, 0),
+            Self::Posctl => (main::POSCTL, 0),
         };
-        (u32::from(main) << 16) | (u32::from(sub) << 24)
+        CustomMode { main, sub }
     }
 
     /// HEARTBEAT.base_mode without the armed bit: CUSTOM_MODE_ENABLED always; the auto modes
@@ -666,11 +657,11 @@ mod tests {
 
     #[test]
     fn heartbeat_mode_encoding_matches_px4() {
-        assert_eq!(FlightMode::Offboard.custom_mode(), 393_216);
-        assert_eq!(FlightMode::Takeoff.custom_mode(), 0x0204_0000);
-        assert_eq!(FlightMode::Hold.custom_mode(), 0x0304_0000);
-        assert_eq!(FlightMode::Rtl.custom_mode(), 0x0504_0000);
-        assert_eq!(FlightMode::Land.custom_mode(), 0x0604_0000);
+        assert_eq!(FlightMode::Offboard.custom_mode().to_u32(), 393_216);
+        assert_eq!(FlightMode::Takeoff.custom_mode().to_u32(), 0x0204_0000);
+        assert_eq!(FlightMode::Hold.custom_mode().to_u32(), 0x0304_0000);
+        assert_eq!(FlightMode::Rtl.custom_mode().to_u32(), 0x0504_0000);
+        assert_eq!(FlightMode::Land.custom_mode().to_u32(), 0x0604_0000);
         assert_eq!(FlightMode::Hold.base_mode(), 29);
         assert_eq!(FlightMode::Hold.base_mode() | 128, 157);
         assert_eq!(FlightMode::Offboard.base_mode(), 17);
@@ -683,11 +674,8 @@ mod tests {
             FlightMode::Offboard,
             FlightMode::Posctl,
         ] {
-            let c = mode.custom_mode();
-            assert_eq!(
-                FlightMode::from_px4((c >> 16) as u8, (c >> 24) as u8),
-                Some(mode)
-            );
+            let c = mode.custom_mode().to_u32();
+            assert_eq!(FlightMode::from_px4(CustomMode::from_u32(c)), Some(mode));
         }
     }
 

@@ -6,7 +6,7 @@
 use std::io::Write;
 use std::net::{Ipv4Addr, Ipv6Addr, SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use mavlink::dialects::common::*;
@@ -20,14 +20,12 @@ use crate::link::{Link, LinkFaults, LinkStats, Received, Tlog};
 use crate::params::{Param, Params};
 use crate::telemetry::{self, Home, Schedule, Snapshot};
 use crate::world::{ControlParams, EpisodeEnd, Scenario, World, WorldParams};
+use mavwire::px4::{unix_us, CustomMode, AUTOPILOT_COMPONENT_ID, FORCE_ARM_DISARM_MAGIC};
 use mavwire::signing::{Signer, SigningKey};
 
-/// PX4 SITL's MAVLink ids for the vehicle (instance 0), and the UGV's system id.
+/// PX4 SITL's system id for the vehicle (instance 0), and the UGV's.
 const SYSTEM_ID: u8 = 1;
-const COMPONENT_ID: u8 = 1;
 const UGV_SYSTEM_ID: u8 = 2;
-/// ARM_DISARM param2 that forces the action.
-const FORCE_MAGIC: f32 = 21196.0;
 /// With `--once`, exit at most this long (simulation time) after the episode ended, if the
 /// vehicle is not disarmed by then.
 const ONCE_GRACE_S: f64 = 30.0;
@@ -373,12 +371,6 @@ pub struct Server {
     logged_rejections: (u64, f64),
 }
 
-fn unix_us() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_micros() as u64)
-}
-
 /// One log line of a link's signing counts (`what`: "signing totals" at exit, "signing counts"
 /// when rejections grew), if it signs.
 fn log_signing_counts(link: &Link, what: &str) {
@@ -716,7 +708,7 @@ impl Server {
         message: &MavMessage,
         now_us: u64,
     ) -> anyhow::Result<()> {
-        self.send(link, (SYSTEM_ID, COMPONENT_ID), message, now_us)
+        self.send(link, (SYSTEM_ID, AUTOPILOT_COMPONENT_ID), message, now_us)
     }
 
     fn broadcast_text(
@@ -759,7 +751,7 @@ impl Server {
         }
         for id in self.ugv_schedule.due(self.boot_s) {
             if let Some(m) = telemetry::ugv_message(id, &self.snapshot(now_us)) {
-                self.send(GCS, (UGV_SYSTEM_ID, COMPONENT_ID), &m, now_us)?;
+                self.send(GCS, (UGV_SYSTEM_ID, AUTOPILOT_COMPONENT_ID), &m, now_us)?;
             }
         }
         Ok(())
@@ -774,7 +766,7 @@ impl Server {
             .is_some_and(|s| s != 0 && s != SYSTEM_ID);
         let for_other_component = message
             .target_component_id()
-            .is_some_and(|c| c != 0 && c != COMPONENT_ID);
+            .is_some_and(|c| c != 0 && c != AUTOPILOT_COMPONENT_ID);
         if for_other_system || for_other_component {
             return Ok(());
         }
@@ -793,9 +785,8 @@ impl Server {
                 self.command(link, asker, c.command, p, now_us)
             }
             MavMessage::SET_MODE(m) => {
-                let main = (m.custom_mode >> 16) as u8;
-                let sub = (m.custom_mode >> 24) as u8;
-                let result = self.set_mode(m.base_mode.bits(), main, sub);
+                let mode = CustomMode::from_u32(m.custom_mode);
+                let result = self.set_mode(m.base_mode.bits(), mode);
                 self.ack(link, asker, MavCmd::MAV_CMD_DO_SET_MODE, result, now_us)
             }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(target) => {
@@ -885,13 +876,13 @@ impl Server {
     }
 
     /// DO_SET_MODE / SET_MODE: only PX4 custom modes (base_mode bit CUSTOM_MODE_ENABLED).
-    fn set_mode(&mut self, base_mode: u8, main: u8, sub: u8) -> MavResult {
+    fn set_mode(&mut self, base_mode: u8, mode: CustomMode) -> MavResult {
         let e = &mut self.episode;
         let view = VehicleView::of(&e.world);
         if base_mode & 1 == 0 {
             return MavResult::MAV_RESULT_DENIED;
         }
-        match FlightMode::from_px4(main, sub) {
+        match FlightMode::from_px4(mode) {
             Some(mode) => e.autopilot.set_mode(mode, &view, &self.params),
             None => MavResult::MAV_RESULT_DENIED,
         }
@@ -913,10 +904,16 @@ impl Server {
             MavCmd::MAV_CMD_COMPONENT_ARM_DISARM if p[0] == 0.0 || p[0] == 1.0 => {
                 let arm = p[0] == 1.0;
                 e.autopilot
-                    .arm_disarm(arm, p[1] == FORCE_MAGIC, &view, &self.params)
+                    .arm_disarm(arm, p[1] == FORCE_ARM_DISARM_MAGIC, &view, &self.params)
             }
             MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => MavResult::MAV_RESULT_DENIED,
-            MavCmd::MAV_CMD_DO_SET_MODE => self.set_mode(p[0] as u8, p[1] as u8, p[2] as u8),
+            MavCmd::MAV_CMD_DO_SET_MODE => {
+                let mode = CustomMode {
+                    main: p[1] as u8,
+                    sub: p[2] as u8,
+                };
+                self.set_mode(p[0] as u8, mode)
+            }
             MavCmd::MAV_CMD_NAV_TAKEOFF => e.autopilot.takeoff(
                 f64::from(p[6]),
                 self.cfg.home.altitude_amsl_m,

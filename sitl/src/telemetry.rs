@@ -246,7 +246,7 @@ pub fn heartbeat(autopilot: &Autopilot) -> MavMessage {
         (false, _) => MavState::MAV_STATE_STANDBY,
     };
     MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-        custom_mode: mode.custom_mode(),
+        custom_mode: mode.custom_mode().to_u32(),
         mavtype: MavType::MAV_TYPE_QUADROTOR,
         autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
         base_mode: MavModeFlag::from_bits_truncate(mode.base_mode() | armed_flag),
