@@ -1,5 +1,5 @@
 """End-to-end: `sitl`'s downward camera stream over real UDP. The frames are reassembled here by
-an independent Python reading of the wire format (the table in lvs/src/frame.rs), so the format
+an independent Python reading of the wire format (the table in mavwire/src/lvsf.rs), so the format
 itself is checked, not only the Rust code against itself."""
 
 import socket

@@ -1,6 +1,6 @@
 //! Camera sources, chosen by a prefix:
 //!
-//! - `udp:HOST:PORT`: binds HOST:PORT and receives the LVSF frame stream (`lvs::frame`, what
+//! - `udp:HOST:PORT`: binds HOST:PORT and receives the LVSF frame stream (`mavwire::lvsf`, what
 //!   `sitl` sends to 127.0.0.1:5600+instance); a receive thread reassembles, and only the newest
 //!   complete frame is kept (the reassembler counts what it drops).
 //! - `dir:PATH`: the PNG/JPEG images of a folder in name order (e.g. `sitl --save-frames`), one
@@ -15,7 +15,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use image::GrayImage;
-use lvs::frame::{PixelFormat, Pushed, Reassembler, ReassemblerStats};
+use mavwire::lvsf::{PixelFormat, Pushed, Reassembler, ReassemblerStats};
 use thiserror::Error;
 
 use crate::v4l2::V4l2Source;
@@ -379,7 +379,7 @@ impl CameraSource {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use lvs::frame::{encode, FrameMeta};
+    use mavwire::lvsf::{encode, FrameMeta};
 
     const SIZE: (u32, u32) = (640, 480);
 

@@ -1,11 +1,11 @@
-//! The camera's LVSF datagrams as the companion receives them (`lvs::frame::Reassembler`, then
+//! The camera's LVSF datagrams as the companion receives them (`mavwire::lvsf::Reassembler`, then
 //! the frame's pixels as an image, as `companion::camera` does): arbitrary datagrams, and the
 //! fragments of a valid frame of fuzzed size and header, reordered, dropped and duplicated.
 #![no_main]
 
 use image::GrayImage;
 use libfuzzer_sys::fuzz_target;
-use lvs::frame::{encode, FrameMeta, PixelFormat, Pushed, Reassembler};
+use mavwire::lvsf::{encode, FrameMeta, PixelFormat, Pushed, Reassembler};
 
 /// Takes the newest frame as the companion's camera does.
 fn take(reassembler: &mut Reassembler) {

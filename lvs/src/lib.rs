@@ -1,14 +1,13 @@
 //! Landing Vision System (LVS) of the paper (section 3.1): the marker, ORB features, matching
 //! against the marker and its localisation by RANSAC homography (`detect`); highlight/darken,
 //! the depthwise separable convolution to 3x3 and ghosting (`state`); the whole per-frame
-//! pipeline (`pipeline`); the named observation layouts (`layout`); the camera frames' wire
-//! format (`frame`, bytes only: the sockets are the binaries').
+//! pipeline (`pipeline`); the marker's track (`track`) and the named observation layouts
+//! (`layout`). Vision only: the camera frames' wire format is `mavwire::lvsf`.
 //!
 //! Pure functions on images, no clock; the one file access is [`MarkerTemplate::load`].
 
 pub mod detect;
 mod error;
-pub mod frame;
 pub mod homography;
 pub mod layout;
 pub mod marker;

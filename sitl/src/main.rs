@@ -16,7 +16,7 @@ use sitl::world::{EstimateNoise, Scenario, WorldParams};
 
 /// A PX4 SITL stand-in: an Iris-like quadrotor on PX4's control cascade and a Husky-like UGV,
 /// speaking MAVLink 2 over UDP on PX4 SITL's ports, and a downward camera whose frames go out as
-/// UDP datagrams (the LVSF format of lvs::frame) at its rate in simulated time; its ground
+/// UDP datagrams (the LVSF format of mavwire::lvsf) at its rate in simulated time; its ground
 /// texture and noise follow --seed for the whole run. One JSON line per episode on stdout; logs
 /// on stderr (RUST_LOG=debug for more).
 #[derive(Debug, Parser)]
@@ -53,7 +53,7 @@ struct Cli {
     /// No downward camera: no frames are rendered or sent.
     #[arg(long, conflicts_with = "save_frames")]
     no_camera: bool,
-    /// Where camera frames go, as LVSF datagrams (lvs::frame) [default: 127.0.0.1:5600+i].
+    /// Where camera frames go, as LVSF datagrams (mavwire::lvsf) [default: 127.0.0.1:5600+i].
     #[arg(long, value_name = "HOST:PORT")]
     camera_addr: Option<String>,
     /// Camera image width, pixels.
@@ -78,7 +78,7 @@ struct Cli {
     #[arg(long, value_name = "GAIN", default_value_t = CameraParams::default().exposure_gain)]
     camera_gain: f64,
     /// Payload bytes per camera datagram (1400 fits an Ethernet MTU; up to 65467 on loopback).
-    #[arg(long, value_name = "BYTES", default_value_t = lvs::frame::DEFAULT_FRAGMENT_BYTES)]
+    #[arg(long, value_name = "BYTES", default_value_t = mavwire::lvsf::DEFAULT_FRAGMENT_BYTES)]
     camera_fragment_bytes: usize,
     /// The marker image on the UGV's plate (PNG or JPEG) [default: a built-in marker].
     #[arg(long, value_name = "FILE")]

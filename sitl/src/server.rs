@@ -76,7 +76,7 @@ const ONBOARD_LINK_ID: u8 = 1;
 pub struct CameraConfig {
     /// The camera and its sensor.
     pub params: CameraParams,
-    /// Where every frame is sent, as `lvs::frame` datagrams (default 127.0.0.1:5600+instance).
+    /// Where every frame is sent, as `mavwire::lvsf` datagrams (default 127.0.0.1:5600+instance).
     pub addr: SocketAddr,
     /// Payload bytes per datagram (default 1400, within an Ethernet MTU).
     pub fragment_bytes: usize,
@@ -147,7 +147,7 @@ impl CameraConfig {
         Self {
             params: CameraParams::default(),
             addr: SocketAddr::from((Ipv4Addr::LOCALHOST, 5600u16.saturating_add(instance))),
-            fragment_bytes: lvs::frame::DEFAULT_FRAGMENT_BYTES,
+            fragment_bytes: mavwire::lvsf::DEFAULT_FRAGMENT_BYTES,
             marker: None,
             save_frames: None,
             faults: CameraFaults::default(),
@@ -180,7 +180,7 @@ struct CameraStream {
     faults: CameraFaults,
     rng: ChaCha8Rng,
     /// The last fresh frame's header, resent while frozen.
-    last_meta: Option<lvs::frame::FrameMeta>,
+    last_meta: Option<mavwire::lvsf::FrameMeta>,
     /// The episode and boot time at which its UGV started.
     ugv_started: Option<(u64, f64)>,
     stats: CameraStats,
@@ -213,7 +213,7 @@ impl CameraStream {
         // Refuses a fragment size the format cannot carry before the first frame.
         let image = image::GrayImage::new(cfg.params.width_px, cfg.params.height_px);
         let meta = frame_meta(&image, 0, 0);
-        lvs::frame::encode(&meta, image.as_raw(), cfg.fragment_bytes)
+        mavwire::lvsf::encode(&meta, image.as_raw(), cfg.fragment_bytes)
             .context("--camera-fragment-bytes")?;
         tracing::info!(
             addr = %cfg.addr,
@@ -301,8 +301,8 @@ impl CameraStream {
     }
 
     /// Sends the current image as frame `meta`, fragmented.
-    fn send(&mut self, meta: &lvs::frame::FrameMeta) -> anyhow::Result<()> {
-        let mut fragments = lvs::frame::encode(meta, self.image.as_raw(), self.fragment_bytes)
+    fn send(&mut self, meta: &mavwire::lvsf::FrameMeta) -> anyhow::Result<()> {
+        let mut fragments = mavwire::lvsf::encode(meta, self.image.as_raw(), self.fragment_bytes)
             .context("camera frame")?;
         while fragments.next_into(&mut self.datagram) {
             if let Err(e) = self.socket.send_to(&self.datagram, self.addr) {
@@ -319,14 +319,18 @@ impl CameraStream {
     }
 }
 
-fn frame_meta(image: &image::GrayImage, sequence: u32, timestamp_us: u64) -> lvs::frame::FrameMeta {
-    lvs::frame::FrameMeta {
+fn frame_meta(
+    image: &image::GrayImage,
+    sequence: u32,
+    timestamp_us: u64,
+) -> mavwire::lvsf::FrameMeta {
+    mavwire::lvsf::FrameMeta {
         sequence,
         timestamp_us,
         // At most 4096 (CameraParams::validate); larger would fail to encode, not wrap.
         width_px: image.width().min(u32::from(u16::MAX)) as u16,
         height_px: image.height().min(u32::from(u16::MAX)) as u16,
-        pixel_format: lvs::frame::PixelFormat::Gray8,
+        pixel_format: mavwire::lvsf::PixelFormat::Gray8,
     }
 }
 
@@ -951,7 +955,7 @@ impl Server {
 mod tests {
     use super::*;
     use crate::world::TrajectorySetpoint;
-    use lvs::frame::{Pushed, Reassembler};
+    use mavwire::lvsf::{Pushed, Reassembler};
 
     fn small_camera(addr: SocketAddr, save_frames: Option<PathBuf>) -> CameraConfig {
         CameraConfig {

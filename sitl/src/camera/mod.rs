@@ -35,7 +35,7 @@ use texture::{ClampMips, MipAtlas};
 pub use texture::{GROUND_TEXEL_M, GROUND_TEXTURE_PX};
 
 /// Largest image side, pixels: what the frame stream carries.
-pub const MAX_SIDE_PX: u32 = lvs::frame::MAX_DIMENSION_PX as u32;
+pub const MAX_SIDE_PX: u32 = mavwire::lvsf::MAX_DIMENSION_PX as u32;
 /// Largest box-blur radius, pixels.
 pub const MAX_BLUR_RADIUS_PX: u32 = 64;
 
