@@ -691,19 +691,25 @@ impl Flight {
             };
             let decision = supervisor.decide(&inputs);
             let velocity = match decision {
-                Decision::Policy(v) => {
+                Decision::Policy {
+                    velocity_ned_m_s: v,
+                } => {
                     if self.phase != Phase::Landing {
                         self.enter(Phase::Landing);
                     }
                     v
                 }
-                Decision::Reacquire(v) => {
+                Decision::Reacquire {
+                    velocity_ned_m_s: v,
+                } => {
                     if self.phase != Phase::Reacquire {
                         self.enter(Phase::Reacquire);
                     }
                     v
                 }
-                Decision::FinalDescent(v) => {
+                Decision::FinalDescent {
+                    velocity_ned_m_s: v,
+                } => {
                     if self.phase != Phase::FinalDescent {
                         self.enter(Phase::FinalDescent);
                     }
@@ -714,7 +720,10 @@ impl Flight {
             if let Some(p) = period {
                 offboard.set_velocity_ned(velocity)?;
                 self.end_period(&p, Some(velocity), true)?;
-            } else if matches!(decision, Decision::Reacquire(_) | Decision::FinalDescent(_)) {
+            } else if matches!(
+                decision,
+                Decision::Reacquire { .. } | Decision::FinalDescent { .. }
+            ) {
                 offboard.set_velocity_ned(velocity)?;
             }
         }

@@ -263,12 +263,18 @@ pub enum Stop {
 /// What to fly this period.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Decision {
-    /// The policy's velocity (NED, m/s), within the limits.
-    Policy([f32; 3]),
+    /// The policy's velocity, within the limits.
+    Policy {
+        velocity_ned_m_s: [f32; 3],
+    },
     /// Hold position and climb to reacquire the marker.
-    Reacquire([f32; 3]),
+    Reacquire {
+        velocity_ned_m_s: [f32; 3],
+    },
     /// Just above the surface: descend onto it with the last horizontal command.
-    FinalDescent([f32; 3]),
+    FinalDescent {
+        velocity_ned_m_s: [f32; 3],
+    },
     Stop(Stop),
 }
 
@@ -371,7 +377,9 @@ impl Supervisor {
         }
         if i.range_m.is_some_and(|r| r <= c.final_descent_range_m) {
             let [north, east, _] = self.policy_velocity;
-            return Decision::FinalDescent(c.limits.clamp([north, east, c.final_descent_m_s]));
+            return Decision::FinalDescent {
+                velocity_ned_m_s: c.limits.clamp([north, east, c.final_descent_m_s]),
+            };
         }
         if let Some(action) = i.action {
             let Ok(PolicyAction {
@@ -399,9 +407,13 @@ impl Supervisor {
             } else {
                 0.0
             };
-            return Decision::Reacquire(c.limits.clamp([0.0, 0.0, climb]));
+            return Decision::Reacquire {
+                velocity_ned_m_s: c.limits.clamp([0.0, 0.0, climb]),
+            };
         }
-        Decision::Policy(self.policy_velocity)
+        Decision::Policy {
+            velocity_ned_m_s: self.policy_velocity,
+        }
     }
 }
 
@@ -466,21 +478,36 @@ mod tests {
     #[test]
     fn the_policy_flies_while_the_marker_is_seen_and_short_losses_keep_its_velocity() {
         let mut s = Supervisor::new(FlightConfig::default(), 10.0);
-        assert_eq!(s.decide(&inputs(10.1)), Decision::Policy([0.5, 0.0, 0.2]));
+        assert_eq!(
+            s.decide(&inputs(10.1)),
+            Decision::Policy {
+                velocity_ned_m_s: [0.5, 0.0, 0.2]
+            }
+        );
         // Lost for less than T1: the policy's velocity of the reused state flies on.
         let lost = Inputs {
             detected: Some(false),
             action: Some(output([0.4, 0.1, 0.2], [0.0; 3])),
             ..inputs(11.0)
         };
-        assert_eq!(s.decide(&lost), Decision::Policy([0.4, 0.1, 0.2]));
+        assert_eq!(
+            s.decide(&lost),
+            Decision::Policy {
+                velocity_ned_m_s: [0.4, 0.1, 0.2]
+            }
+        );
         // No frame this period: the last velocity stays.
         let no_frame = Inputs {
             detected: None,
             action: None,
             ..inputs(11.5)
         };
-        assert_eq!(s.decide(&no_frame), Decision::Policy([0.4, 0.1, 0.2]));
+        assert_eq!(
+            s.decide(&no_frame),
+            Decision::Policy {
+                velocity_ned_m_s: [0.4, 0.1, 0.2]
+            }
+        );
     }
 
     #[test]
@@ -493,23 +520,30 @@ mod tests {
             altitude_m,
             ..inputs(t_s)
         };
-        assert!(matches!(s.decide(&lost(1.0, 3.5)), Decision::Policy(_)));
+        assert!(matches!(s.decide(&lost(1.0, 3.5)), Decision::Policy { .. }));
         assert_eq!(
             s.decide(&lost(2.5, 3.5)),
-            Decision::Reacquire([0.0, 0.0, -0.5])
+            Decision::Reacquire {
+                velocity_ned_m_s: [0.0, 0.0, -0.5]
+            }
         );
         assert!(s.is_reacquiring());
         assert_eq!(
             s.decide(&lost(5.0, 5.2)),
-            Decision::Reacquire([0.0; 3]),
+            Decision::Reacquire {
+                velocity_ned_m_s: [0.0; 3]
+            },
             "stops climbing"
         );
         assert!(
-            matches!(s.decide(&inputs(6.0)), Decision::Policy(_)),
+            matches!(s.decide(&inputs(6.0)), Decision::Policy { .. }),
             "reacquired"
         );
         assert!(!s.is_reacquiring());
-        assert!(matches!(s.decide(&lost(15.9, 4.0)), Decision::Reacquire(_)));
+        assert!(matches!(
+            s.decide(&lost(15.9, 4.0)),
+            Decision::Reacquire { .. }
+        ));
         assert_eq!(s.decide(&lost(16.1, 4.0)), Decision::Stop(Stop::MarkerLost));
     }
 
@@ -517,7 +551,12 @@ mod tests {
     fn just_above_the_plate_the_final_descent_replaces_the_policy_and_the_marker_lost_hold() {
         let c = FlightConfig::default();
         let mut s = Supervisor::new(c.clone(), 0.0);
-        assert_eq!(s.decide(&inputs(0.1)), Decision::Policy([0.5, 0.0, 0.2]));
+        assert_eq!(
+            s.decide(&inputs(0.1)),
+            Decision::Policy {
+                velocity_ned_m_s: [0.5, 0.0, 0.2]
+            }
+        );
         // 0.15 m over the plate, the marker unseen for 3 s (too close): no climb, no policy.
         let low = Inputs {
             range_m: Some(0.15),
@@ -525,13 +564,18 @@ mod tests {
             action: Some(output([0.0, 0.0, -1.0], [0.0, 0.0, -1.0])),
             ..inputs(3.0)
         };
-        assert_eq!(s.decide(&low), Decision::FinalDescent([0.5, 0.0, 0.5]));
+        assert_eq!(
+            s.decide(&low),
+            Decision::FinalDescent {
+                velocity_ned_m_s: [0.5, 0.0, 0.5]
+            }
+        );
         // Out of range is no final descent; touchdown still stops the flight.
         let high = Inputs {
             range_m: None,
             ..inputs(3.1)
         };
-        assert!(matches!(s.decide(&high), Decision::Policy(_)));
+        assert!(matches!(s.decide(&high), Decision::Policy { .. }));
         let down = Inputs {
             on_ground: true,
             ..low
@@ -581,8 +625,8 @@ mod tests {
             on_ground: true,
             ..inputs(1.0)
         };
-        assert!(matches!(s.decide(&ground), Decision::Policy(_)));
-        assert!(matches!(s.decide(&inputs(1.1)), Decision::Policy(_)));
+        assert!(matches!(s.decide(&ground), Decision::Policy { .. }));
+        assert!(matches!(s.decide(&inputs(1.1)), Decision::Policy { .. }));
         assert_eq!(
             s.decide(&Inputs { t_s: 1.2, ..ground }),
             Decision::Stop(Stop::Landed)
@@ -647,9 +691,15 @@ mod tests {
                         ..inputs(0.0)
                     };
                     let (kind, [n, e, d]) = match s.decide(&i) {
-                        Decision::Policy(v) => (0, v),
-                        Decision::Reacquire(v) => (1, v),
-                        Decision::FinalDescent(v) => (2, v),
+                        Decision::Policy {
+                            velocity_ned_m_s: v,
+                        } => (0, v),
+                        Decision::Reacquire {
+                            velocity_ned_m_s: v,
+                        } => (1, v),
+                        Decision::FinalDescent {
+                            velocity_ned_m_s: v,
+                        } => (2, v),
                         Decision::Stop(_) => break,
                     };
                     checked[kind] += 1;

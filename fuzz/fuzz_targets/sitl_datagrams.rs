@@ -9,7 +9,7 @@ use std::net::SocketAddr;
 use landing_fuzz::datagrams;
 use libfuzzer_sys::fuzz_target;
 use sitl::params::Params;
-use sitl::server::{Config, Server};
+use sitl::server::{Config, LinkId, Server};
 use sitl::telemetry::Home;
 use sitl::world::{Scenario, WorldParams};
 
@@ -39,7 +39,7 @@ fuzz_target!(|data: &[u8]| {
     let senders: [SocketAddr; 2] = ["127.0.0.1:1".parse().unwrap(), "127.0.0.1:2".parse().unwrap()];
     let mut events = std::io::sink();
     for d in datagrams(data) {
-        let link = usize::from(d.bytes.first().copied().unwrap_or(0) & 1);
+        let link = LinkId::ALL[usize::from(d.bytes.first().copied().unwrap_or(0) & 1)];
         server
             .inject(link, &d.bytes, senders[usize::from(d.sender)])
             .expect("handling a datagram never fails");

@@ -340,8 +340,28 @@ fn save_png(image: &image::GrayImage, path: &Path) -> anyhow::Result<()> {
         .with_context(|| format!("cannot write {}", path.display()))
 }
 
-const ONBOARD: usize = 0;
-const GCS: usize = 1;
+/// The stand-in's two MAVLink links, as PX4 SITL opens them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LinkId {
+    /// The onboard link (14580+i, partner 14540+i): the companion's, MAVSDK's.
+    Onboard = 0,
+    /// The GCS link (18570+i): QGroundControl's; the UGV's telemetry goes here too.
+    Gcs = 1,
+}
+
+impl LinkId {
+    /// Both, in the order of the server's link arrays.
+    pub const ALL: [LinkId; 2] = [LinkId::Onboard, LinkId::Gcs];
+}
+
+/// Signing rejections at the last log line about them.
+#[derive(Debug, Clone, Copy, Default)]
+struct LoggedRejections {
+    /// Rejected frames of both links together.
+    rejected: u64,
+    /// When the line was logged, boot time, s.
+    at_s: f64,
+}
 
 struct Episode {
     index: u64,
@@ -371,8 +391,7 @@ pub struct Server {
     /// The counters at the last episode report, so each report counts its own episode.
     reported_links: [LinkStats; 2],
     reported_camera: CameraStats,
-    /// Signing rejections at the last log line about them, and when it was (boot time).
-    logged_rejections: (u64, f64),
+    logged_rejections: LoggedRejections,
 }
 
 /// One log line of a link's signing counts (`what`: "signing totals" at exit, "signing counts"
@@ -488,7 +507,7 @@ impl Server {
             now: Instant::now(),
             reported_links: [LinkStats::default(); 2],
             reported_camera: CameraStats::default(),
-            logged_rejections: (0, 0.0),
+            logged_rejections: LoggedRejections::default(),
             cfg,
         })
     }
@@ -545,8 +564,9 @@ impl Server {
     pub fn tick(&mut self, events: &mut impl Write) -> anyhow::Result<bool> {
         let now_us = unix_us();
         self.now = Instant::now();
-        for link in [ONBOARD, GCS] {
-            let received = self.links[link].receive(now_us, self.now, self.tlog.as_mut())?;
+        for link in LinkId::ALL {
+            let received =
+                self.links[link as usize].receive(now_us, self.now, self.tlog.as_mut())?;
             for rx in received {
                 self.handle(link, rx, now_us)?;
             }
@@ -568,12 +588,16 @@ impl Server {
         Ok(false)
     }
 
-    /// Handles one datagram as if link `link` (0 onboard, 1 GCS) had just delivered it from
-    /// `from`: the socket-free entry of the fuzz target and the in-process tests.
-    pub fn inject(&mut self, link: usize, datagram: &[u8], from: SocketAddr) -> anyhow::Result<()> {
+    /// Handles one datagram as if `link` had just delivered it from `from`: the socket-free
+    /// entry of the fuzz target and the in-process tests.
+    pub fn inject(
+        &mut self,
+        link: LinkId,
+        datagram: &[u8],
+        from: SocketAddr,
+    ) -> anyhow::Result<()> {
         let now_us = unix_us();
-        let link = link.min(GCS);
-        for rx in self.links[link].accept(datagram, from, now_us, self.tlog.as_mut())? {
+        for rx in self.links[link as usize].accept(datagram, from, now_us, self.tlog.as_mut())? {
             self.handle(link, rx, now_us)?;
         }
         Ok(())
@@ -587,11 +611,14 @@ impl Server {
             .iter()
             .filter_map(|l| l.signer().map(|s| s.counts.rejected()))
             .sum();
-        let (logged, at_s) = self.logged_rejections;
-        if rejected == logged || self.boot_s - at_s < 1.0 {
+        let logged = self.logged_rejections;
+        if rejected == logged.rejected || self.boot_s - logged.at_s < 1.0 {
             return;
         }
-        self.logged_rejections = (rejected, self.boot_s);
+        self.logged_rejections = LoggedRejections {
+            rejected,
+            at_s: self.boot_s,
+        };
         for link in &self.links {
             log_signing_counts(link, "signing counts");
         }
@@ -669,11 +696,11 @@ impl Server {
 
     /// What the links and the camera carried and dropped since the last report.
     fn fault_counts(&mut self) -> serde_json::Value {
-        let onboard = self.links[ONBOARD].stats();
-        let gcs = self.links[GCS].stats();
+        let onboard = self.links[LinkId::Onboard as usize].stats();
+        let gcs = self.links[LinkId::Gcs as usize].stats();
         let mut counts = serde_json::json!({
-            "onboard": onboard.since(&self.reported_links[ONBOARD]),
-            "gcs": gcs.since(&self.reported_links[GCS]),
+            "onboard": onboard.since(&self.reported_links[LinkId::Onboard as usize]),
+            "gcs": gcs.since(&self.reported_links[LinkId::Gcs as usize]),
         });
         self.reported_links = [onboard, gcs];
         if let Some(camera) = &self.camera {
@@ -696,19 +723,19 @@ impl Server {
 
     fn send(
         &mut self,
-        link: usize,
+        link: LinkId,
         source: (u8, u8),
         message: &MavMessage,
         now_us: u64,
     ) -> anyhow::Result<()> {
-        self.links[link]
+        self.links[link as usize]
             .send(source, message, now_us, self.now, self.tlog.as_mut())
-            .with_context(|| format!("{} link: send failed", self.links[link].name))
+            .with_context(|| format!("{} link: send failed", self.links[link as usize].name))
     }
 
     fn send_vehicle(
         &mut self,
-        link: usize,
+        link: LinkId,
         message: &MavMessage,
         now_us: u64,
     ) -> anyhow::Result<()> {
@@ -731,7 +758,7 @@ impl Server {
             id: 0,
             chunk_seq: 0,
         });
-        for link in [ONBOARD, GCS] {
+        for link in LinkId::ALL {
             self.send_vehicle(link, &message, now_us)?;
         }
         Ok(())
@@ -746,8 +773,8 @@ impl Server {
     }
 
     fn send_telemetry(&mut self, now_us: u64) -> anyhow::Result<()> {
-        for link in [ONBOARD, GCS] {
-            for id in self.schedules[link].due(self.boot_s) {
+        for link in LinkId::ALL {
+            for id in self.schedules[link as usize].due(self.boot_s) {
                 if let Some(m) = telemetry::vehicle_message(id, &self.snapshot(now_us)) {
                     self.send_vehicle(link, &m, now_us)?;
                 }
@@ -755,7 +782,12 @@ impl Server {
         }
         for id in self.ugv_schedule.due(self.boot_s) {
             if let Some(m) = telemetry::ugv_message(id, &self.snapshot(now_us)) {
-                self.send(GCS, (UGV_SYSTEM_ID, AUTOPILOT_COMPONENT_ID), &m, now_us)?;
+                self.send(
+                    LinkId::Gcs,
+                    (UGV_SYSTEM_ID, AUTOPILOT_COMPONENT_ID),
+                    &m,
+                    now_us,
+                )?;
             }
         }
         Ok(())
@@ -763,7 +795,7 @@ impl Server {
 
     // PX4 still answers SET_MODE and PING, which MAVLink marks deprecated.
     #[allow(deprecated)]
-    fn handle(&mut self, link: usize, rx: Received, now_us: u64) -> anyhow::Result<()> {
+    fn handle(&mut self, link: LinkId, rx: Received, now_us: u64) -> anyhow::Result<()> {
         let message = &rx.message;
         let for_other_system = message
             .target_system_id()
@@ -839,7 +871,7 @@ impl Server {
 
     fn param_replies(
         &mut self,
-        link: usize,
+        link: LinkId,
         replies: Vec<crate::params::ParamReply>,
         now_us: u64,
     ) -> anyhow::Result<()> {
@@ -848,7 +880,7 @@ impl Server {
             match reply {
                 ParamReply::ToAsker(m) => self.send_vehicle(link, &m, now_us)?,
                 ParamReply::ToAll(m) => {
-                    for l in [ONBOARD, GCS] {
+                    for l in LinkId::ALL {
                         self.send_vehicle(l, &m, now_us)?;
                     }
                 }
@@ -862,7 +894,7 @@ impl Server {
 
     fn ack(
         &mut self,
-        link: usize,
+        link: LinkId,
         asker: (u8, u8),
         command: MavCmd,
         result: MavResult,
@@ -896,7 +928,7 @@ impl Server {
     #[allow(deprecated)]
     fn command(
         &mut self,
-        link: usize,
+        link: LinkId,
         asker: (u8, u8),
         command: MavCmd,
         p: [f32; 7],
@@ -929,7 +961,7 @@ impl Server {
                 e.autopilot.set_mode(FlightMode::Rtl, &view, &self.params)
             }
             MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
-                self.schedules[link].set_interval(p[0] as u32, p[1], self.boot_s)
+                self.schedules[link as usize].set_interval(p[0] as u32, p[1], self.boot_s)
             }
             MavCmd::MAV_CMD_REQUEST_MESSAGE | MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES => {
                 let id = if command == MavCmd::MAV_CMD_REQUEST_MESSAGE {
