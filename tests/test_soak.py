@@ -1,6 +1,8 @@
 """The soak (scripts/soak) in small: a few consecutive episodes with one `sitl` and a fresh
-`companion` per episode, the shipped policy, debug binaries. The 200-episode run and its
-figures are in the README (Soak)."""
+`companion` per episode, the shipped policy, debug binaries. Three episodes are too few for the
+soak's own memory check (the least-squares slope of sitl's RSS over the second half of a long
+run, docs/reliability.md): here sitl's RSS must stay within a bound that any leak per frame or
+per message breaks (a leaked 640x480 frame is 300 kB, and an episode streams hundreds)."""
 
 import json
 import os
@@ -10,7 +12,11 @@ import sys
 from conftest import COMPANION_BIN, ROOT, SITL_BIN, SPEED
 
 
-def test_consecutive_episodes_are_all_reported_with_no_memory_growth_or_stuck_state(tmp_path):
+# sitl's resident set may grow by at most this much from the first episode to the last, kB.
+MAX_RSS_GROWTH_KB = 8 * 1024
+
+
+def test_consecutive_episodes_are_all_reported_without_a_leak_or_stuck_state(tmp_path):
     out = tmp_path / "soak"
     env = {**os.environ, "SITL_BIN": SITL_BIN, "COMPANION_BIN": COMPANION_BIN}
     result = subprocess.run([sys.executable, str(ROOT / "scripts" / "soak"), "--episodes", "3",
@@ -24,6 +30,8 @@ def test_consecutive_episodes_are_all_reported_with_no_memory_growth_or_stuck_st
     episodes = [json.loads(line) for line in lines[:-1]]
     assert [e["episode"] for e in episodes] == [0, 1, 2]
     assert all(e["companion_outcome"] for e in episodes), "every companion reported"
-    assert all(e["sitl_rss_kb"] > 0 for e in episodes)
+    rss = [e["sitl_rss_kb"] for e in episodes]
+    assert all(r > 0 for r in rss)
+    assert max(rss) - rss[0] <= MAX_RSS_GROWTH_KB, f"sitl's RSS per episode, kB: {rss}"
     assert json.loads((out / "summary.json").read_text()) == summary
     assert (out / "episodes.csv").read_text().count("\n") == 4
