@@ -19,13 +19,16 @@
 use std::time::Instant;
 
 use image::GrayImage;
-use lvs::detect::testframes::{self, Camera, Draw, Pose};
+use lvs::detect::testframes::{self, Camera, Pose};
 use lvs::marker::{generate, MARKER_SIDE_M};
 use lvs::orb::{Descriptor, Keypoint, Orb};
 use lvs::state::StateParams;
 use lvs::{DetectorParams, LandingVisionSystem, MarkerTemplate};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+
+mod common;
+use common::Rng8;
 
 const N_FRAMES: usize = 300;
 /// Frames in which the marker is hidden (lost).
@@ -34,21 +37,6 @@ const SEED: u64 = 0x1A5D_7AC4;
 /// Marker width at the start and the end of the sequence at 640 px frame width, pixels.
 const FIRST_PX: f64 = 30.0;
 const LAST_PX: f64 = 400.0;
-
-/// The benchmark's random source.
-struct Rng8(ChaCha8Rng);
-
-impl Draw for Rng8 {
-    fn uniform(&mut self, range: std::ops::Range<f64>) -> f64 {
-        self.0.random_range(range)
-    }
-    fn int(&mut self, range: std::ops::Range<i32>) -> i32 {
-        self.0.random_range(range)
-    }
-    fn chance(&mut self, p: f64) -> bool {
-        self.0.random_bool(p)
-    }
-}
 
 fn main() {
     let rounds: usize = std::env::var("LVS_BENCH_ROUNDS")

@@ -12,7 +12,8 @@ use std::ops::Range;
 use image::{GrayImage, Luma};
 use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
 
-use super::{bilinear, Detection};
+use super::template::bilinear;
+use super::Detection;
 use crate::marker::{generate, MARKER_SIDE_M};
 
 /// Husky top plate, metres (long side along the marker's x).
@@ -325,6 +326,49 @@ pub fn frame(rng: &mut impl Draw, camera: &Camera, pose: Option<&Pose>) -> GrayI
     let ground = background(rng, camera);
     let texture = pose.map(|p| generate(texture_side_px(p)));
     render(rng, camera, &ground, pose.zip(texture.as_ref()))
+}
+
+/// Two consecutive views of the marker over the same ground (the tracking tests' and the
+/// `detection` benchmark's): the second view's pose and both frames.
+pub struct Pair {
+    pub second: Pose,
+    pub frames: [GrayImage; 2],
+}
+
+/// A [`Pair`]: the marker `size_px` wide, rotated and tilted at random (tilt up to `tilt_deg`),
+/// then moved by `step_px` in a random direction, `grow` times as wide and turned by
+/// `turn_deg`.
+#[allow(clippy::too_many_arguments)] // a motion, spelled out
+pub fn pair(
+    rng: &mut impl Draw,
+    camera: &Camera,
+    size_px: f64,
+    tilt_deg: f64,
+    step_px: f64,
+    grow: f64,
+    turn_deg: f64,
+) -> Pair {
+    let (w, h) = (f64::from(camera.width_px), f64::from(camera.height_px));
+    let yaw = rng.uniform(0.0..360.0);
+    let tilt = if tilt_deg > 0.0 {
+        rng.uniform(0.0..tilt_deg)
+    } else {
+        0.0
+    };
+    let axis = rng.uniform(0.0..std::f64::consts::TAU);
+    let half = (0.4 * size_px * grow.max(1.0) + step_px).min(w.min(h) / 2.0 - 2.0);
+    let c = [rng.uniform(half..w - half), rng.uniform(half..h - half)];
+    let dir = rng.uniform(0.0..std::f64::consts::TAU);
+    let c2 = [c[0] + step_px * dir.cos(), c[1] + step_px * dir.sin()];
+    let first = pose_at(camera, size_px, yaw, tilt, axis, c);
+    let second = pose_at(camera, size_px * grow, yaw + turn_deg, tilt, axis, c2);
+    let ground = background(rng, camera);
+    let mut view = |p: &Pose| {
+        let texture = generate(texture_side_px(p));
+        render(rng, camera, &ground, Some((p, &texture)))
+    };
+    let frames = [view(&first), view(&second)];
+    Pair { second, frames }
 }
 
 /// Centre error of a detection against the truth, pixels (infinite if none).
