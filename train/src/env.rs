@@ -15,13 +15,13 @@
 
 use std::collections::BTreeMap;
 
-use policy::Contract;
 use image::GrayImage;
 use lvs::layout::{ObservationLayout, Observer};
 use lvs::state::{StateParams, STATE_LEN};
 use lvs::track::VehicleState;
 use lvs::{DetectorParams, LandingVisionSystem, LvsOutput, MarkerTemplate};
 use nalgebra::Vector3;
+use policy::Contract;
 use serde::{Deserialize, Serialize};
 use sitl::autopilot::{Autopilot, VehicleView};
 use sitl::camera::{Camera, CameraError, CameraParams, Scene};
@@ -57,6 +57,11 @@ pub struct RewardParams {
     /// shaping, Ng et al. 1999). It reads the simulator's true state, so it exists in training
     /// only; the policy never sees it.
     pub progress_per_m: f32,
+    /// Horizontal progress reward per metre (default 0: eqs. 5-6 as written): as
+    /// `progress_per_m`, for the decrease of the true horizontal distance between the UAV and
+    /// the marker. It pays for closing in on the UGV before the descent pays: with the 3-D
+    /// distance alone, dropping straight down is most of the progress there is to be had.
+    pub horizontal_progress_per_m: f32,
     /// Subtracted from every step's reward: this much times the squared change of the action
     /// since the previous step (default 0: eqs. 5-6 as written). A jittery policy swings the
     /// airframe, and with it the camera, from step to step, so that the LVS loses the marker.
@@ -71,6 +76,7 @@ impl Default for RewardParams {
             step_penalty: 2.0,
             rc_cell_threshold: 0.0,
             progress_per_m: 0.0,
+            horizontal_progress_per_m: 0.0,
             action_change_penalty: 0.0,
         }
     }
@@ -525,9 +531,10 @@ impl LandingEnv {
         hi[0] >= 0.0 && lo[0] <= w && hi[1] >= 0.0 && lo[1] <= h
     }
 
-    /// The true distance between the UAV and the marker, m.
-    fn marker_distance_m(&self) -> f64 {
-        (self.world.marker_position_ned_m() - self.world.uav().position_ned_m).norm()
+    /// The true distance between the UAV and the marker, and its horizontal part, m.
+    fn marker_distances_m(&self) -> (f64, f64) {
+        let offset = self.world.marker_position_ned_m() - self.world.uav().position_ned_m;
+        (offset.norm(), offset.xy().norm())
     }
 
     /// One control period with action in [-1,1]^3 (tanh output), velocity setpoint through
@@ -547,12 +554,14 @@ impl LandingEnv {
             Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])),
             f64::NAN,
         );
-        let distance_before_m = self.marker_distance_m();
+        let (distance_before_m, horizontal_before_m) = self.marker_distances_m();
         self.world.step(&setpoint, true, self.params.control_dt_s());
         self.end = self.world.episode_end();
         self.observe();
         let reward = &self.params.reward;
-        let progress_m = (distance_before_m - self.marker_distance_m()) as f32;
+        let (distance_m, horizontal_m) = self.marker_distances_m();
+        let progress_m = (distance_before_m - distance_m) as f32;
+        let horizontal_progress_m = (horizontal_before_m - horizontal_m) as f32;
         let change: f32 = action
             .iter()
             .zip(&self.last_action)
@@ -563,6 +572,7 @@ impl LandingEnv {
             obs: self.obs.clone(),
             reward: reward.reward(&self.lvs_output, self.end.as_ref())
                 + reward.progress_per_m * progress_m
+                + reward.horizontal_progress_per_m * horizontal_progress_m
                 - reward.action_change_penalty * change,
             done: self.end.is_some(),
             end: self.end,
@@ -899,6 +909,56 @@ mod tests {
             );
         }
         assert_eq!(privileged[6..], [-0.5, 0.0, 0.2]);
+    }
+
+    #[test]
+    fn the_progress_rewards_pay_the_decrease_of_the_true_distances_to_the_marker() {
+        let run = |progress_per_m: f32, horizontal_progress_per_m: f32| {
+            let mut env = LandingEnv::new(EnvParams {
+                reward: RewardParams {
+                    progress_per_m,
+                    horizontal_progress_per_m,
+                    ..RewardParams::default()
+                },
+                ..EnvParams::default()
+            })
+            .expect("valid");
+            env.reset(&spec("a", 5), 5);
+            let mut offsets = vec![env.privileged()];
+            let mut rewards = Vec::new();
+            // North towards the marker while descending, then away from it.
+            for action in [[0.8, 0.0, 0.5]; 8]
+                .into_iter()
+                .chain([[-0.8, 0.3, 0.0]; 8])
+            {
+                rewards.push(env.step(action).reward);
+                offsets.push(env.privileged());
+            }
+            (rewards, offsets)
+        };
+        let (plain, offsets) = run(0.0, 0.0);
+        let (shaped, _) = run(10.0, 30.0);
+        let norm = |o: &[f32; PRIVILEGED_LEN], n: usize| {
+            o[..n].iter().map(|v| f64::from(v * v)).sum::<f64>().sqrt()
+        };
+        let (mut closer, mut away) = (0, 0);
+        for k in 0..plain.len() {
+            let (before, after) = (&offsets[k], &offsets[k + 1]);
+            let progress = norm(before, 3) - norm(after, 3);
+            let horizontal = norm(before, 2) - norm(after, 2);
+            let expected = 10.0 * progress + 30.0 * horizontal;
+            let paid = f64::from(shaped[k] - plain[k]);
+            assert!(
+                (paid - expected).abs() < 1e-3,
+                "step {k}: {paid} vs {expected}"
+            );
+            if horizontal > 0.01 {
+                closer += 1;
+            } else if horizontal < -0.01 {
+                away += 1;
+            }
+        }
+        assert!(closer >= 4 && away >= 4, "closer {closer}, away {away}");
     }
 
     #[test]

@@ -6,7 +6,7 @@ use crate::nets::{dense, ExportLayerError};
 use crate::normalize::ObsNormalizer;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::sac::{Sac, SacConfig};
-use crate::td3::{Td3, Td3Config};
+use crate::td3::{Exploration, Td3, Td3Config};
 use candle_core::Device;
 use candle_nn::{Linear, VarMap};
 use policy::onnx::{Activation, Mlp};
@@ -76,6 +76,10 @@ pub struct Schedule {
     /// Threads stepping them (the results do not depend on it; default 1).
     #[arg(long, default_value_t = 1)]
     pub env_threads: usize,
+    /// Factor on every reward the learner stores (the returns in metrics.csv stay unscaled);
+    /// the optimal policy is the same, the critics' targets smaller (paper: 1).
+    #[arg(long, default_value_t = 1.0)]
+    pub reward_scale: f32,
 }
 
 impl Default for Schedule {
@@ -91,6 +95,7 @@ impl Default for Schedule {
             normalize_observations: false,
             envs: 1,
             env_threads: 1,
+            reward_scale: 1.0,
         }
     }
 }
@@ -172,8 +177,13 @@ impl Learner {
         }
     }
 
-    /// The action in [-1, 1]^n for one observation; exploring (noise, sampling) or not.
-    pub fn act(&mut self, obs: &[f32], explore: bool) -> candle_core::Result<Vec<f32>> {
+    /// The action in [-1, 1]^n for one observation; exploring (TD3: `explore`'s noise, SAC: a
+    /// sample) or not (`None`).
+    pub fn act(
+        &mut self,
+        obs: &[f32],
+        explore: Option<&mut Exploration>,
+    ) -> candle_core::Result<Vec<f32>> {
         let normalized;
         let obs = match &self.normalizer {
             Some(n) => {
@@ -184,7 +194,7 @@ impl Learner {
         };
         match &mut self.algorithm {
             Algorithm::Td3(l) => l.act(obs, explore),
-            Algorithm::Sac(l) => l.act(obs, explore),
+            Algorithm::Sac(l) => l.act(obs, explore.is_some()),
         }
     }
 
@@ -327,7 +337,7 @@ mod tests {
         for &x0 in &starts {
             let mut x = x0;
             for _ in 0..STEPS {
-                let a = learner.act(&[x], false).unwrap()[0];
+                let a = learner.act(&[x], None).unwrap()[0];
                 let (next, r) = toy_step(x, a);
                 total += r;
                 x = next;
@@ -344,8 +354,9 @@ mod tests {
         let before = evaluate(&mut learner);
         for _ in 0..episodes {
             let mut x: f32 = rng.random_range(-1.0..1.0);
+            let mut exploration = Exploration::default();
             for _ in 0..STEPS {
-                let a = learner.act(&[x], true).unwrap()[0];
+                let a = learner.act(&[x], Some(&mut exploration)).unwrap()[0];
                 let (next, r) = toy_step(x, a);
                 replay.push(&[x], &[a], r, &[next], false);
                 x = next;
@@ -355,7 +366,7 @@ mod tests {
         let after = evaluate(&mut learner);
         let probe = [-0.8f32, 0.0, 0.8]
             .iter()
-            .map(|&x| learner.act(&[x], false).unwrap()[0])
+            .map(|&x| learner.act(&[x], None).unwrap()[0])
             .collect();
         (before, after, probe)
     }
@@ -423,7 +434,7 @@ mod tests {
         for mut learner in [td3(), sac()] {
             let mlp = learner.policy_mlp().unwrap();
             for x in [-0.7f32, 0.1, 0.9] {
-                let want = learner.act(&[x], false).unwrap();
+                let want = learner.act(&[x], None).unwrap();
                 let got = mlp.forward(&[x]);
                 assert_eq!(got.len(), 1);
                 assert!((got[0] - want[0]).abs() < 1e-5, "{got:?} vs {want:?}");

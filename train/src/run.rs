@@ -23,7 +23,7 @@ use crate::land_acl::{LandAcl, LandAclConfig, Proposal, Task, TaskType};
 use crate::learner::{Algo, Learner, Schedule};
 use crate::replay::ReplayBuffer;
 use crate::sac::SacConfig;
-use crate::td3::Td3Config;
+use crate::td3::{Exploration, Td3Config};
 use crate::vec_env::VecEnv;
 use lvs::layout::ObservationLayout;
 use rand::{Rng, RngCore, SeedableRng};
@@ -264,6 +264,13 @@ impl TrainConfig {
         if self.schedule.envs == 0 || self.schedule.env_threads == 0 {
             return bad("envs and env_threads must be > 0");
         }
+        let scale = self.schedule.reward_scale;
+        if !(scale.is_finite() && scale > 0.0) {
+            return bad("reward_scale must be a number > 0");
+        }
+        if !(0.0..1.0).contains(&self.td3.exploration_correlation) {
+            return bad("td3: exploration_correlation must be in [0, 1)");
+        }
         let hidden = match self.algo {
             Algo::Td3 => &self.td3.hidden,
             Algo::Sac => &self.sac.hidden,
@@ -363,6 +370,8 @@ struct Slot {
     proposal: Proposal,
     obs: Vec<f32>,
     critic_obs: Vec<f32>,
+    /// The exploration noise of this episode (TD3).
+    exploration: Exploration,
     episode_return: f32,
     steps: usize,
 }
@@ -505,8 +514,9 @@ impl Trial {
         self.learner.observe(&next_critic_obs);
         // A timeout is no terminal state: the value target still bootstraps from it.
         let terminal = step.end.is_some_and(|e| e.reason != EndReason::Timeout);
+        let reward = step.reward * self.config.schedule.reward_scale;
         self.replay
-            .push(critic_obs, action, step.reward, &next_critic_obs, terminal);
+            .push(critic_obs, action, reward, &next_critic_obs, terminal);
         (next_critic_obs, terminal)
     }
 
@@ -522,6 +532,7 @@ impl Trial {
             proposal,
             obs,
             critic_obs,
+            exploration: Exploration::default(),
             episode_return: 0.0,
             steps: 0,
         });
@@ -592,7 +603,7 @@ impl Trial {
             let mut actions = Vec::with_capacity(self.slots.len());
             let mut labels = Vec::with_capacity(self.slots.len());
             for i in 0..self.slots.len() {
-                let Some(slot) = &self.slots[i] else {
+                let Some(slot) = &mut self.slots[i] else {
                     // An idle env's step changes nothing.
                     actions.push([0.0; 3]);
                     labels.push(None);
@@ -611,7 +622,8 @@ impl Trial {
                 let action = if explore && self.steps_done < self.config.schedule.random_steps {
                     [0; 3].map(|_| self.warmup_rng.random_range(-1.0f32..=1.0))
                 } else {
-                    let a = self.learner.act(&slot.obs, explore)?;
+                    let exploration = explore.then_some(&mut slot.exploration);
+                    let a = self.learner.act(&slot.obs, exploration)?;
                     [a[0], a[1], a[2]]
                 };
                 if explore {
@@ -634,7 +646,7 @@ impl Trial {
                     self.demos.push(
                         &slot.critic_obs,
                         &label,
-                        step.reward,
+                        step.reward * self.config.schedule.reward_scale,
                         &next_critic_obs,
                         terminal,
                     );
@@ -758,7 +770,7 @@ impl Trial {
                 flown.push((
                     critic_obs,
                     action,
-                    step.reward,
+                    step.reward * self.config.schedule.reward_scale,
                     next_critic_obs.clone(),
                     terminal,
                 ));

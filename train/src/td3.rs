@@ -9,7 +9,11 @@
 //! - eq. 3, every `policy_delay` updates: the actor ascends Q_1(s, pi(s)) (minimises its negative
 //!   mean), then eq. 4 moves every target towards its network by `tau`.
 //!
-//! Exploration adds N(0, exploration_noise^2) to the actor's output, clipped to [-1, 1].
+//! Exploration adds noise of std `exploration_noise` to the actor's output, clipped to [-1, 1]:
+//! white Gaussian noise (Fujimoto's) by default, or with `exploration_correlation` rho > 0 an
+//! AR(1) process per env, n_t = rho n_(t-1) + sqrt(1 - rho^2) eps_t (a discrete
+//! Ornstein-Uhlenbeck process with the same std), so that exploration moves the UAV somewhere
+//! instead of averaging out within a few control periods ([`Exploration`]).
 //!
 //! Learning from demonstrations (TD3+BC, Fujimoto & Gu 2021): given a mini-batch of
 //! demonstrated transitions (s_d, a_d) and a weight alpha, the actor instead minimises
@@ -57,6 +61,10 @@ pub struct Td3Config {
     /// Std of the Gaussian exploration noise added to the actor's output (Fujimoto: 0.1).
     #[arg(long, default_value_t = 0.1)]
     pub exploration_noise: f64,
+    /// Correlation rho of the exploration noise from one step to the next, in [0, 1): 0 is
+    /// white noise (Fujimoto's); rho decorrelates in about 1 / (1 - rho) steps.
+    #[arg(long, default_value_t = 0.0)]
+    pub exploration_correlation: f64,
 }
 
 impl Default for Td3Config {
@@ -71,8 +79,17 @@ impl Default for Td3Config {
             policy_noise: 0.2,
             noise_clip: 0.5,
             exploration_noise: 0.1,
+            exploration_correlation: 0.0,
         }
     }
+}
+
+/// The exploration noise of one env: its state carries over from step to step within an
+/// episode; a new episode starts a new one.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Exploration {
+    /// The last noise per action component (empty, or NaN: none drawn yet).
+    noise: Vec<f32>,
 }
 
 /// Losses of one update (the actor's only when it was updated).
@@ -161,14 +178,30 @@ impl Td3 {
         })
     }
 
-    /// The action for one observation: tanh(actor), plus exploration noise when `explore`.
-    pub fn act(&mut self, obs: &[f32], explore: bool) -> candle_core::Result<Vec<f32>> {
+    /// The action for one observation: tanh(actor), plus the next exploration noise of
+    /// `explore`'s env when exploring.
+    pub fn act(
+        &mut self,
+        obs: &[f32],
+        explore: Option<&mut Exploration>,
+    ) -> candle_core::Result<Vec<f32>> {
         let mut action = first_row(&self.actor.forward(&row(obs, &self.device)?)?.tanh()?)?;
-        if explore && self.config.exploration_noise > 0.0 {
-            let noise = Normal::new(0.0, self.config.exploration_noise as f32)
-                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-            for a in &mut action {
-                *a = (*a + noise.sample(&mut self.rng)).clamp(-1.0, 1.0);
+        let std = self.config.exploration_noise as f32;
+        if let Some(exploration) = explore.filter(|_| std > 0.0) {
+            let noise =
+                Normal::new(0.0, std).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+            let rho = self.config.exploration_correlation as f32;
+            let fresh = (1.0 - rho * rho).sqrt();
+            exploration.noise.resize(action.len(), f32::NAN);
+            for (a, n) in action.iter_mut().zip(&mut exploration.noise) {
+                let eps = noise.sample(&mut self.rng);
+                // The first step of an episode draws from the stationary distribution.
+                *n = if n.is_nan() {
+                    eps
+                } else {
+                    rho * *n + fresh * eps
+                };
+                *a = (*a + *n).clamp(-1.0, 1.0);
             }
         }
         Ok(action)
@@ -289,7 +322,7 @@ mod tests {
         ];
         let mut sum = 0.0;
         for p in &probes {
-            let a = td3.act(p, false).unwrap();
+            let a = td3.act(p, None).unwrap();
             sum += a
                 .iter()
                 .zip(demonstrated(p))
@@ -317,7 +350,7 @@ mod tests {
             td3.update(&batch, alpha.map(|a| (&demo, a))).unwrap();
         }
         let after = distance(&mut td3);
-        (before, after, td3.act(&[0.2, -0.4], false).unwrap())
+        (before, after, td3.act(&[0.2, -0.4], None).unwrap())
     }
 
     #[test]
@@ -354,5 +387,37 @@ mod tests {
             clone_demos(Some(2.5), 20, 4).2,
             "another seed, other weights"
         );
+    }
+
+    /// The noise added to a fixed observation's action over `steps` exploring steps.
+    fn exploration_noise(correlation: f64, steps: usize) -> Vec<f32> {
+        let config = Td3Config {
+            hidden: vec![8],
+            exploration_noise: 0.1,
+            exploration_correlation: correlation,
+            ..Td3Config::default()
+        };
+        let mut td3 = Td3::new(config, 2, 2, 1, 5).unwrap();
+        let obs = [0.1, -0.2];
+        let mean = td3.act(&obs, None).unwrap()[0];
+        let mut exploration = Exploration::default();
+        (0..steps)
+            .map(|_| td3.act(&obs, Some(&mut exploration)).unwrap()[0] - mean)
+            .collect()
+    }
+
+    #[test]
+    fn correlated_exploration_keeps_its_std_and_carries_over_from_step_to_step() {
+        for rho in [0.0f32, 0.9] {
+            let noise = exploration_noise(f64::from(rho), 20_000);
+            let n = noise.len() as f32;
+            let std = (noise.iter().map(|v| v * v).sum::<f32>() / n).sqrt();
+            let lag1 = noise.windows(2).map(|w| w[0] * w[1]).sum::<f32>() / (n * std * std);
+            assert!((std - 0.1).abs() < 0.01, "rho {rho}: std {std}");
+            assert!(
+                (lag1 - rho).abs() < 0.05,
+                "rho {rho}: lag-1 correlation {lag1}"
+            );
+        }
     }
 }

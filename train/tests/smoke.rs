@@ -96,13 +96,23 @@ fn presets_and_config_checks() {
     let mut bad = fast.clone();
     bad.land_acl.eta = 0.95;
     assert!(bad.validate().is_err());
+    for scale in [0.0, -1.0, f32::NAN] {
+        let mut bad = fast.clone();
+        bad.schedule.reward_scale = scale;
+        assert!(bad.validate().is_err(), "reward_scale {scale}");
+    }
+    for rho in [1.0, -0.1, f64::NAN] {
+        let mut bad = fast.clone();
+        bad.td3.exploration_correlation = rho;
+        assert!(bad.validate().is_err(), "exploration_correlation {rho}");
+    }
     let text = toml::to_string(&fast).unwrap();
     let back: TrainConfig = toml::from_str(&text).unwrap();
     assert_eq!(back, fast);
 }
 
 #[test]
-fn a_trained_policy_exports_and_flies_the_same_through_the_companion_runtime() {
+fn a_trained_policy_exports_and_flies_the_same_through_the_policy_runtime() {
     let config = tiny(Algo::Td3, Curriculum::None);
     let mut trial = Trial::new(&config, 0).unwrap();
     trial.next_episode().unwrap();
@@ -200,4 +210,17 @@ fn a_from_scratch_run_of_two_envs_repeats_bit_for_bit_on_any_number_of_threads()
     assert_eq!(train.len(), 3);
     assert!(train.iter().all(|r| r.critic_loss.is_finite()));
     assert_eq!(one.iter().filter(|r| r.phase == Phase::Test).count(), 1);
+}
+
+#[test]
+fn a_reward_scale_changes_what_the_critics_learn_but_not_the_logged_returns() {
+    let mut config = tiny_of("scratch", Algo::Td3, Curriculum::None);
+    config.schedule.random_steps = 1_000; // both episodes fly the same warm-up actions
+    let plain = run(&config);
+    config.schedule.reward_scale = 0.01;
+    let scaled = run(&config);
+    let returns = |r: &[EpisodeRecord]| r.iter().map(|e| e.episode_return).collect::<Vec<_>>();
+    assert_eq!(returns(&plain), returns(&scaled));
+    assert_ne!(plain[0].critic_loss, scaled[0].critic_loss);
+    assert!(scaled[0].critic_loss < plain[0].critic_loss);
 }
