@@ -3,7 +3,7 @@
 //! exported by `policy::onnx::export` and loaded from disk as the flight loads them. Prints the
 //! median, p90, p99 and max over many calls after a warm-up.
 //!
-//! `cargo bench -p policy --bench policy`
+//! `cargo bench --workspace --bench policy`
 
 use std::collections::BTreeMap;
 use std::hint::black_box;
