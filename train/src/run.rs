@@ -271,6 +271,10 @@ impl TrainConfig {
         if !(0.0..1.0).contains(&self.td3.exploration_correlation) {
             return bad("td3: exploration_correlation must be in [0, 1)");
         }
+        let penalty = self.td3.pre_tanh_penalty;
+        if !(penalty.is_finite() && penalty >= 0.0) {
+            return bad("td3: pre_tanh_penalty must be a number >= 0");
+        }
         let hidden = match self.algo {
             Algo::Td3 => &self.td3.hidden,
             Algo::Sac => &self.sac.hidden,

@@ -61,6 +61,11 @@ pub struct Td3Config {
     /// Std of the Gaussian exploration noise added to the actor's output (Fujimoto: 0.1).
     #[arg(long, default_value_t = 0.1)]
     pub exploration_noise: f64,
+    /// Added to the actor's loss: this much times the mean square of its output before the
+    /// tanh (0: none, Fujimoto's). An actor pushed into tanh's flat tails gets no gradient
+    /// back out of them; the penalty keeps its outputs where the gradient lives.
+    #[arg(long, default_value_t = 0.0)]
+    pub pre_tanh_penalty: f64,
     /// Correlation rho of the exploration noise from one step to the next, in [0, 1): 0 is
     /// white noise (Fujimoto's); rho decorrelates in about 1 / (1 - rho) steps.
     #[arg(long, default_value_t = 0.0)]
@@ -79,6 +84,7 @@ impl Default for Td3Config {
             policy_noise: 0.2,
             noise_clip: 0.5,
             exploration_noise: 0.1,
+            pre_tanh_penalty: 0.0,
             exploration_correlation: 0.0,
         }
     }
@@ -245,7 +251,8 @@ impl Td3 {
         };
         // Eq. 3 and 4, delayed.
         if self.updates.checked_rem(self.config.policy_delay.max(1)) == Some(0) {
-            let pi = self.actor.forward(&batch.obs)?.tanh()?;
+            let pre_tanh = self.actor.forward(&batch.obs)?;
+            let pi = pre_tanh.tanh()?;
             let q_pi = q(&self.critic1, &batch.critic_obs, &pi)?;
             let actor_loss = match bc {
                 None => q_pi.mean_all()?.neg()?,
@@ -256,6 +263,11 @@ impl Td3 {
                     let bc_loss = (pi_demo - &demos.act)?.sqr()?.mean_all()?;
                     ((q_pi.mean_all()? * -lambda)? + bc_loss)?
                 }
+            };
+            let actor_loss = if c.pre_tanh_penalty > 0.0 {
+                (actor_loss + (pre_tanh.sqr()?.mean_all()? * c.pre_tanh_penalty)?)?
+            } else {
+                actor_loss
             };
             self.actor_opt.backward_step(&actor_loss)?;
             losses.actor = Some(actor_loss.to_scalar::<f32>()?);
@@ -419,5 +431,39 @@ mod tests {
                 "rho {rho}: lag-1 correlation {lag1}"
             );
         }
+    }
+
+    #[test]
+    fn the_pre_tanh_penalty_keeps_the_actor_out_of_tanhs_tails() {
+        // One state whose reward is the action: the critic learns Q = a, and the actor chases
+        // a -> 1, deeper and deeper into tanh's flat tail unless the penalty holds it back.
+        let act_after_training = |pre_tanh_penalty: f64| {
+            let config = Td3Config {
+                hidden: vec![16],
+                actor_lr: 1e-2,
+                critic_lr: 1e-2,
+                pre_tanh_penalty,
+                ..Td3Config::default()
+            };
+            let mut td3 = Td3::new(config, 1, 1, 1, 3).unwrap();
+            let mut replay = ReplayBuffer::new(1_000, 1, 1);
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            for _ in 0..500 {
+                let a: f32 = rng.random_range(-1.0..1.0);
+                replay.push(&[0.5], &[a], a, &[0.5], true);
+            }
+            for _ in 0..600 {
+                let batch = replay.sample(64, &mut rng, &Device::Cpu).unwrap().unwrap();
+                td3.update(&batch, None).unwrap();
+            }
+            td3.act(&[0.5], None).unwrap()[0]
+        };
+        let free = act_after_training(0.0);
+        let penalised = act_after_training(1.0);
+        assert!(
+            free > 0.99,
+            "without the penalty the actor saturates: {free}"
+        );
+        assert!((0.1..0.8).contains(&penalised), "with it: {penalised}");
     }
 }

@@ -106,6 +106,11 @@ fn presets_and_config_checks() {
         bad.td3.exploration_correlation = rho;
         assert!(bad.validate().is_err(), "exploration_correlation {rho}");
     }
+    for penalty in [-1.0, f64::INFINITY, f64::NAN] {
+        let mut bad = fast.clone();
+        bad.td3.pre_tanh_penalty = penalty;
+        assert!(bad.validate().is_err(), "pre_tanh_penalty {penalty}");
+    }
     let text = toml::to_string(&fast).unwrap();
     let back: TrainConfig = toml::from_str(&text).unwrap();
     assert_eq!(back, fast);
