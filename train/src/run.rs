@@ -166,11 +166,11 @@ impl TrainConfig {
         match name {
             "paper" => Ok(paper),
             // From scratch, no teacher: the observation the companion builds from the LVS and
-            // PX4's telemetry, eqs. 5-6 plus a progress reward, a privileged critic, and the
-            // usual off-policy schedule (one update per env step on batches of 128 after a
-            // random warm-up) instead of the paper's 50 updates per episode on batches of 16:
-            // the best of the variants measured in docs/training.md (normalised observations
-            // and 20 s episodes did worse).
+            // PX4's telemetry, eqs. 5-6 plus a progress reward, a privileged critic, the usual
+            // off-policy schedule (one update per env step on batches of 128 after a random
+            // warm-up) instead of the paper's 50 updates per episode on batches of 16, and a
+            // penalty that keeps the actor out of tanh's tails: the best of the variants
+            // measured in docs/training.md (normalised observations and 20 s episodes did worse).
             "scratch" => Ok(Self {
                 schedule: Schedule {
                     batch_size: 128,
@@ -186,6 +186,7 @@ impl TrainConfig {
                     critic_lr: 3e-4,
                     hidden: vec![64, 64],
                     exploration_noise: 0.2,
+                    pre_tanh_penalty: 1.0,
                     ..Td3Config::default()
                 },
                 sac: SacConfig {
