@@ -1,7 +1,8 @@
 //! The thin shell around the world and the autopilot: two UDP links as PX4 SITL opens them,
-//! message dispatch, the telemetry schedule, episodes, the tlog, the camera stream, and pacing
-//! simulation time against the wall clock. Messages take effect at the next physics step, so the
-//! same commands at the same simulation times give the same flight at any `--speed`.
+//! the telemetry schedule, episodes, the tlog and pacing simulation time against the wall clock
+//! (here); message dispatch (`dispatch.rs`); the camera stream (`camera.rs`). Messages take effect
+//! at the next physics step, so the same commands at the same simulation times give the same
+//! flight at any `--speed`.
 
 use std::io::Write;
 use std::net::{Ipv4Addr, SocketAddr};
