@@ -381,6 +381,16 @@ struct Slot {
     steps: usize,
 }
 
+/// What a transition stored in the replay buffer holds beside its observation and action.
+struct Stored {
+    /// The critic's observation after the step.
+    next_critic_obs: Vec<f32>,
+    /// The step's reward, scaled by `reward_scale`.
+    reward: f32,
+    /// Whether the step ended in a terminal state.
+    terminal: bool,
+}
+
 /// ChaCha stream ids of a trial's random consumers.
 const STREAM_REPLAY: u64 = 1;
 const STREAM_CURRICULUM_TASKS: u64 = 2;
@@ -506,23 +516,25 @@ impl Trial {
     }
 
     /// Stores env `i`'s `step`, flown with `action` from `critic_obs`, in the replay buffer and
-    /// adds its next observation to the normalisation's statistics; that observation (the
-    /// critic's) and whether the step ended in a terminal state.
-    fn store(
-        &mut self,
-        i: usize,
-        critic_obs: &[f32],
-        action: &[f32; 3],
-        step: &Step,
-    ) -> (Vec<f32>, bool) {
+    /// adds its next observation to the normalisation's statistics; the transition's rest as
+    /// stored.
+    fn store(&mut self, i: usize, critic_obs: &[f32], action: &[f32; 3], step: &Step) -> Stored {
         let next_critic_obs = self.critic_obs(i, &step.obs);
         self.learner.observe(&next_critic_obs);
-        // A timeout is no terminal state: the value target still bootstraps from it.
-        let terminal = step.end.is_some_and(|e| e.reason != EndReason::Timeout);
-        let reward = step.reward * self.config.schedule.reward_scale;
-        self.replay
-            .push(critic_obs, action, reward, &next_critic_obs, terminal);
-        (next_critic_obs, terminal)
+        let stored = Stored {
+            reward: step.reward * self.config.schedule.reward_scale,
+            // A timeout is no terminal state: the value target still bootstraps from it.
+            terminal: step.end.is_some_and(|e| e.reason != EndReason::Timeout),
+            next_critic_obs,
+        };
+        self.replay.push(
+            critic_obs,
+            action,
+            stored.reward,
+            &stored.next_critic_obs,
+            stored.terminal,
+        );
+        stored
     }
 
     /// Starts an episode of the proposed task in env `i`.
@@ -646,20 +658,20 @@ impl Trial {
                 let Some(mut slot) = self.slots[i].take() else {
                     continue;
                 };
-                let (next_critic_obs, terminal) = self.store(i, &slot.critic_obs, action, &step);
+                let stored = self.store(i, &slot.critic_obs, action, &step);
                 if let Some(label) = label {
                     self.demos.push(
                         &slot.critic_obs,
                         &label,
-                        step.reward * self.config.schedule.reward_scale,
-                        &next_critic_obs,
-                        terminal,
+                        stored.reward,
+                        &stored.next_critic_obs,
+                        stored.terminal,
                     );
                 }
                 slot.episode_return += step.reward;
                 slot.steps += 1;
                 slot.obs = step.obs;
-                slot.critic_obs = next_critic_obs;
+                slot.critic_obs = stored.next_critic_obs;
                 match step.end {
                     Some(end) => records.extend(self.finish(slot, &end)?),
                     None => self.slots[i] = Some(slot),
@@ -771,18 +783,18 @@ impl Trial {
                     .act(self.envs.env(0), &obs)
                     .map_err(RunError::Invalid)?;
                 let step = self.envs.env_mut(0).step(action);
-                let (next_critic_obs, terminal) = self.store(0, &critic_obs, &action, &step);
+                let stored = self.store(0, &critic_obs, &action, &step);
                 flown.push((
                     critic_obs,
                     action,
-                    step.reward * self.config.schedule.reward_scale,
-                    next_critic_obs.clone(),
-                    terminal,
+                    stored.reward,
+                    stored.next_critic_obs.clone(),
+                    stored.terminal,
                 ));
                 episode_return += step.reward;
                 steps += 1;
                 obs = step.obs;
-                critic_obs = next_critic_obs;
+                critic_obs = stored.next_critic_obs;
                 end = step.end;
             }
             let end =

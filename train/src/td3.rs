@@ -94,7 +94,7 @@ impl Default for Td3Config {
 /// episode; a new episode starts a new one.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Exploration {
-    /// The last noise per action component (empty, or NaN: none drawn yet).
+    /// The last noise per action component (empty: none drawn yet).
     noise: Vec<f32>,
 }
 
@@ -198,15 +198,12 @@ impl Td3 {
                 Normal::new(0.0, std).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
             let rho = self.config.exploration_correlation as f32;
             let fresh = (1.0 - rho * rho).sqrt();
-            exploration.noise.resize(action.len(), f32::NAN);
+            // The first step of an episode draws from the stationary distribution.
+            let first = exploration.noise.is_empty();
+            exploration.noise.resize(action.len(), 0.0);
             for (a, n) in action.iter_mut().zip(&mut exploration.noise) {
                 let eps = noise.sample(&mut self.rng);
-                // The first step of an episode draws from the stationary distribution.
-                *n = if n.is_nan() {
-                    eps
-                } else {
-                    rho * *n + fresh * eps
-                };
+                *n = if first { eps } else { rho * *n + fresh * eps };
                 *a = (*a + *n).clamp(-1.0, 1.0);
             }
         }
