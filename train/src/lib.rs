@@ -9,7 +9,8 @@
 //!   learners' layers.
 //! - [`td3`], [`sac`]: the learners, sharing [`replay`], [`nets`] and [`learner`] (the
 //!   update schedule); [`land_acl`]: the curriculum and its difficulty discriminator.
-//! - [`run`]: one training trial; [`report`]: metrics.csv and the training plots.
+//! - [`run`]: one training trial; [`select`]: keeping its best policy; [`report`]:
+//!   metrics.csv and the training plots.
 
 pub mod baseline;
 pub mod env;
@@ -23,5 +24,6 @@ pub mod replay;
 pub mod report;
 pub mod run;
 pub mod sac;
+pub mod select;
 pub mod td3;
 pub mod vec_env;

@@ -1,8 +1,10 @@
-//! What a training run writes besides the policy: `metrics.csv` (one row per episode), the
+//! What a training run writes besides the policy: `metrics.csv` (one row per episode),
+//! `selection.csv` (the validated snapshots of a policy selection), the
 //! learning curve (Figure 9a: mean and spread over trials) and the discriminator's loss
 //! (Figure 9b).
 
 use crate::run::{EpisodeRecord, Phase};
+use crate::select::Validation;
 use std::io::Write;
 use std::path::Path;
 
@@ -71,6 +73,37 @@ pub fn write_metrics(path: &Path, rows: &[(EpisodeRecord, f64)]) -> Result<(), R
     writeln!(file, "{METRICS_HEADER}").map_err(io)?;
     for (r, wall_s) in rows {
         writeln!(file, "{}", metrics_row(r, *wall_s)).map_err(io)?;
+    }
+    file.flush().map_err(io)
+}
+
+/// Writes `selection.csv`: per trial, every validated snapshot (`select` module) and whether
+/// it is the trial's chosen one.
+pub fn write_selection(
+    path: &Path,
+    trials: &[(usize, &[Validation])],
+    chosen: impl Fn(usize) -> Option<Validation>,
+) -> Result<(), ReportError> {
+    let io = |source| ReportError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    let mut file = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
+    writeln!(file, "trial,episode,landed,flights,mean_landing_distance_m,chosen").map_err(io)?;
+    for (trial, validations) in trials {
+        let chosen = chosen(*trial);
+        for v in *validations {
+            writeln!(
+                file,
+                "{trial},{},{},{},{},{}",
+                v.episode,
+                v.landed,
+                v.flights,
+                v.mean_landing_distance_m,
+                u8::from(chosen.is_some_and(|c| c.episode == v.episode))
+            )
+            .map_err(io)?;
+        }
     }
     file.flush().map_err(io)
 }

@@ -23,9 +23,13 @@ use crate::land_acl::{LandAcl, LandAclConfig, Proposal, Task, TaskType};
 use crate::learner::{Algo, Learner, Schedule};
 use crate::replay::ReplayBuffer;
 use crate::sac::SacConfig;
+use crate::select::{Selection, Selector, Validation};
 use crate::td3::{Exploration, Td3Config};
 use crate::vec_env::VecEnv;
+use crate::evaluate::EvaluateError;
+use crate::nets::ExportLayerError;
 use lvs::layout::ObservationLayout;
+use policy::onnx::Mlp;
 use rand::{Rng, RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -124,6 +128,9 @@ pub struct TrainConfig {
     /// Learning from demonstrations (none in the paper preset).
     #[serde(default)]
     pub demos: Demos,
+    /// Keeping the trial's best policy (`select` module; off in the paper preset).
+    #[serde(default)]
+    pub selection: Selection,
     /// The environment.
     #[serde(default)]
     pub env: EnvParams,
@@ -141,6 +148,12 @@ pub enum RunError {
     /// A tensor operation failed.
     #[error("learner: {0}")]
     Candle(#[from] candle_core::Error),
+    /// The actor could not be exported.
+    #[error("export: {0}")]
+    Export(#[from] ExportLayerError),
+    /// A validation flight of the policy selection failed.
+    #[error("policy selection: {0}")]
+    Selection(#[from] EvaluateError),
     /// A value that cannot work.
     #[error("{0}")]
     Invalid(String),
@@ -161,6 +174,7 @@ impl TrainConfig {
             sac: SacConfig::default(),
             land_acl: LandAclConfig::default(),
             demos: Demos::default(),
+            selection: Selection::default(),
             env: EnvParams::default(),
         };
         match name {
@@ -170,7 +184,8 @@ impl TrainConfig {
             // off-policy schedule (one update per env step on batches of 128 after a random
             // warm-up) instead of the paper's 50 updates per episode on batches of 16, and a
             // penalty that keeps the actor out of tanh's tails: the best of the variants
-            // measured in docs/training.md (normalised observations and 20 s episodes did worse).
+            // measured in docs/training.md (normalised observations and 20 s episodes did worse);
+            // the policy is the best of the actors validated every 50 episodes from the 500th.
             "scratch" => Ok(Self {
                 schedule: Schedule {
                     batch_size: 128,
@@ -188,6 +203,11 @@ impl TrainConfig {
                     exploration_noise: 0.2,
                     pre_tanh_penalty: 1.0,
                     ..Td3Config::default()
+                },
+                selection: Selection {
+                    every: 50,
+                    from: 500,
+                    flights: 20,
                 },
                 sac: SacConfig {
                     actor_lr: 3e-4,
@@ -304,9 +324,23 @@ impl TrainConfig {
         if learns_from_demos && demos.demo_episodes == 0 {
             return bad("demos: bc_updates and bc_alpha need demo_episodes > 0");
         }
+        if self.selection.every > 0 && self.selection.flights < 2 {
+            return bad("selection: select_flights must be at least 2 (one basic, one frontier)");
+        }
         self.env.validate()?;
         Ok(())
     }
+}
+
+/// A finished trial's policy.
+#[derive(Debug, Clone)]
+pub struct TrialPolicy {
+    /// The exported actor: the chosen snapshot's with a selection, else the last.
+    pub mlp: Mlp,
+    /// Every snapshot's validation (empty without a selection).
+    pub validations: Vec<Validation>,
+    /// The chosen snapshot's validation (None without a selection).
+    pub chosen: Option<Validation>,
 }
 
 /// Training episode, or an episode of a capability test.
@@ -397,6 +431,7 @@ const STREAM_CURRICULUM_TASKS: u64 = 2;
 const STREAM_EPISODES: u64 = 3;
 const STREAM_WARMUP: u64 = 4;
 const STREAM_DEMOS: u64 = 5;
+const STREAM_SELECTION: u64 = 6;
 
 fn stream(seed: u64, id: u64) -> ChaCha8Rng {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -432,6 +467,8 @@ pub struct Trial {
     /// Test episodes of the current capability test still to start, and those ended.
     tests_to_start: usize,
     test_records: Vec<EpisodeRecord>,
+    /// The validation of the snapshots (None without a selection).
+    selector: Option<Selector>,
 }
 
 impl Trial {
@@ -463,6 +500,17 @@ impl Trial {
             Curriculum::None => None,
         };
         let buffer = || ReplayBuffer::asymmetric(schedule.replay_capacity, n_obs, n_critic_obs, 3);
+        let selection = &config.selection;
+        let selector = if selection.every > 0 {
+            Some(Selector::start(
+                &config.env,
+                config.env.contract(Default::default()),
+                selection.flights,
+                stream(seed, STREAM_SELECTION).next_u64(),
+            )?)
+        } else {
+            None
+        };
         Ok(Self {
             config: config.clone(),
             index,
@@ -485,6 +533,30 @@ impl Trial {
             episodes_done: 0,
             tests_to_start: 0,
             test_records: Vec::new(),
+            selector,
+        })
+    }
+
+    /// The finished trial's policy: the best validated snapshot with a selection (the last
+    /// actor is always a candidate), else the last actor.
+    pub fn into_policy(self) -> Result<TrialPolicy, RunError> {
+        let last = self.learner.policy_mlp()?;
+        let Some(selector) = self.selector else {
+            return Ok(TrialPolicy {
+                mlp: last,
+                validations: Vec::new(),
+                chosen: None,
+            });
+        };
+        let selected = selector.finish()?;
+        let (chosen, mlp) = match selected.best {
+            Some((validation, mlp)) => (Some(validation), mlp),
+            None => (None, last),
+        };
+        Ok(TrialPolicy {
+            mlp,
+            validations: selected.validations,
+            chosen,
         })
     }
 
@@ -740,6 +812,12 @@ impl Trial {
         record.episode = self.episodes_done;
         record.critic_loss = losses.critic;
         record.actor_loss = losses.actor;
+        if let Some(selector) = &self.selector {
+            let done = self.episodes_done;
+            if self.config.selection.due(done) || done == self.config.episodes {
+                selector.validate(done, self.learner.policy_mlp()?);
+            }
+        }
         if self
             .acl
             .as_ref()

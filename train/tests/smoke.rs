@@ -229,3 +229,49 @@ fn a_reward_scale_changes_what_the_critics_learn_but_not_the_logged_returns() {
     assert_ne!(plain[0].critic_loss, scaled[0].critic_loss);
     assert!(scaled[0].critic_loss < plain[0].critic_loss);
 }
+
+#[test]
+fn a_policy_selection_validates_snapshots_beside_training_and_exports_the_chosen_one() {
+    let mut config = tiny_of("scratch", Algo::Td3, Curriculum::LandAcl);
+    config.episodes = 3;
+    config.schedule.batch_size = 16;
+    config.schedule.random_steps = 10;
+    config.selection.every = 2;
+    config.selection.from = 1;
+    config.selection.flights = 2;
+    let mut trial = Trial::new(&config, 0).unwrap();
+    let mut with = Vec::new();
+    while !trial.finished() {
+        with.extend(trial.next_episode().unwrap());
+    }
+    let selected = trial.into_policy().unwrap();
+    // Episode 2 is due, and the last actor is always a candidate.
+    let episodes: Vec<usize> = selected.validations.iter().map(|v| v.episode).collect();
+    assert_eq!(episodes, [2, 3]);
+    assert!(selected.validations.iter().all(|v| v.flights == 2));
+    let best = selected
+        .validations
+        .iter()
+        .copied()
+        .reduce(|best, v| if v.beats(&best) { v } else { best })
+        .unwrap();
+    assert_eq!(selected.chosen.map(|c| c.episode), Some(best.episode));
+
+    // The validations do not touch the training: the same records without them, and the
+    // chosen actor is the one a run stopped at its episode ends with.
+    config.selection = Default::default();
+    assert_eq!(format!("{with:?}"), format!("{:?}", run(&config)));
+    config.episodes = best.episode;
+    let mut stopped = Trial::new(&config, 0).unwrap();
+    while !stopped.finished() {
+        stopped.next_episode().unwrap();
+    }
+    let stopped = stopped.into_policy().unwrap();
+    assert_eq!(stopped.mlp, selected.mlp);
+    assert!(stopped.validations.is_empty() && stopped.chosen.is_none());
+
+    config.selection.every = 10;
+    config.selection.flights = 1;
+    let err = Trial::new(&config, 0).err().unwrap().to_string();
+    assert!(err.contains("select_flights"), "{err}");
+}

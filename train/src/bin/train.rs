@@ -17,8 +17,9 @@ use std::time::Instant;
 use train::land_acl::LandAclConfig;
 use train::learner::{Algo, Schedule};
 use train::report;
-use train::run::{Curriculum, Demos, RunError, TrainConfig, Trial, PRESETS};
+use train::run::{Curriculum, Demos, RunError, TrainConfig, Trial, TrialPolicy, PRESETS};
 use train::sac::SacConfig;
+use train::select::{Selection, Validation};
 use train::td3::Td3Config;
 
 /// What the run is; the hyperparameters follow in their own groups.
@@ -80,6 +81,7 @@ fn command(algo: Algo) -> Command {
         Algo::Sac => SacConfig::augment_args(cmd.next_help_heading("SAC")),
     };
     let cmd = LandAclConfig::augment_args(cmd.next_help_heading("Land-ACL"));
+    let cmd = Selection::augment_args(cmd.next_help_heading("Policy selection"));
     Demos::augment_args(cmd.next_help_heading("Demonstrations (PID baseline)"))
 }
 
@@ -175,6 +177,12 @@ fn effective_config(run: &RunArgs, matches: &ArgMatches) -> Result<TrainConfig> 
         toml::Value::try_from(demos)?,
         matches,
     );
+    let selection = Selection::from_arg_matches(matches)?;
+    override_from_cli(
+        section(&mut table, "selection"),
+        toml::Value::try_from(selection)?,
+        matches,
+    );
     let what = run
         .config
         .as_ref()
@@ -203,7 +211,7 @@ fn git_commit() -> Option<String> {
 /// What a finished trial hands back.
 struct TrialResult {
     index: usize,
-    policy: policy::onnx::Mlp,
+    policy: TrialPolicy,
 }
 
 fn main() {
@@ -311,7 +319,7 @@ fn run() -> Result<()> {
                             })?;
                         done.push(TrialResult {
                             index,
-                            policy: trial.learner().policy_mlp()?,
+                            policy: trial.into_policy()?,
                         });
                     }
                 })
@@ -387,7 +395,8 @@ fn run() -> Result<()> {
     }
     rows.sort_by_key(|(r, _)| r.trial);
     report::write_metrics(&metrics_path, &rows)?;
-    let best = report::best_trial(&rows, config.trials);
+    trials.sort_by_key(|t| t.index);
+    let best = best_trial(&trials).unwrap_or_else(|| report::best_trial(&rows, config.trials));
     let policy = trials
         .iter()
         .find(|t| t.index == best)
@@ -405,22 +414,62 @@ fn run() -> Result<()> {
     );
     provenance.insert("episodes".to_string(), config.episodes.to_string());
     provenance.insert("trial".to_string(), format!("{best} of {}", config.trials));
+    if let Some(chosen) = &policy.policy.chosen {
+        provenance.insert("selected".to_string(), describe(chosen));
+    }
     provenance.insert("command".to_string(), args.join(" "));
     if let Some(commit) = commit {
         provenance.insert("git_commit".to_string(), commit);
     }
     let contract = config.env.contract(provenance);
     let policy_path = out.join("policy.onnx");
-    policy::onnx::export(&policy.policy, &contract, &policy_path)
+    policy::onnx::export(&policy.policy.mlp, &contract, &policy_path)
         .with_context(|| format!("cannot write {}", policy_path.display()))?;
+    if config.selection.every > 0 {
+        let path = out.join("selection.csv");
+        let validations: Vec<_> = trials
+            .iter()
+            .map(|t| (t.index, &t.policy.validations[..]))
+            .collect();
+        report::write_selection(&path, &validations, |trial| {
+            trials.iter().find(|t| t.index == trial)?.policy.chosen
+        })?;
+    }
     report::plot_learning_curve(&out.join("learning_curve.png"), &rows, config.trials)?;
     report::plot_dd_loss(&out.join("dd_loss.png"), &rows, config.trials)?;
     let summary = report::summary(&rows);
+    let chosen = policy
+        .policy
+        .chosen
+        .as_ref()
+        .map_or(String::new(), |c| format!(" ({})", describe(c)));
     eprintln!(
-        "train: done in {:.0} s; {}; policy of trial {best}: {}",
+        "train: done in {:.0} s; {}; policy of trial {best}{chosen}: {}",
         started.elapsed().as_secs_f64(),
         summary,
         policy_path.display()
     );
     Ok(())
+}
+
+/// With a policy selection, the trial whose chosen snapshot is the best (the highest index on
+/// a tie).
+fn best_trial(trials: &[TrialResult]) -> Option<usize> {
+    let mut best: Option<(usize, Validation)> = None;
+    for t in trials {
+        if let Some(v) = t.policy.chosen {
+            if best.as_ref().is_none_or(|(_, b)| v.beats(b)) {
+                best = Some((t.index, v));
+            }
+        }
+    }
+    best.map(|(index, _)| index)
+}
+
+/// "the actor after episode 950: 19 of 20 validation flights landed, 0.12 m".
+fn describe(v: &Validation) -> String {
+    format!(
+        "the actor after episode {}: {} of {} validation flights landed, {:.2} m",
+        v.episode, v.landed, v.flights, v.mean_landing_distance_m
+    )
 }

@@ -1,0 +1,219 @@
+//! Keeping a trial's best policy: every `every` training episodes (from episode `from` on) the
+//! actor is exported, loaded by the policy runtime (the artifact that ships) and flown without
+//! exploration on a fixed validation set of the training tasks: `flights` flights, half from
+//! the `basic` task type, half from `frontier`, their seeds drawn once per trial from its own
+//! stream (not the seeds `evaluate` flies). The snapshot that lands most of them, the lowest
+//! mean landing distance breaking a tie and the later snapshot a second tie (the one trained
+//! longer), becomes the trial's policy instead of its last actor; the last actor is always a
+//! candidate.
+//!
+//! The flights run on a thread of their own while training goes on (a lone run leaves the
+//! second core idle); they see only the snapshot, so the choice is the same bit for bit
+//! whenever they finish.
+
+use crate::env::{EnvParams, LandingEnv};
+use crate::evaluate::{fly_trial, EvaluateError, PolicyPilot};
+use policy::onnx::Mlp;
+use policy::Contract;
+use serde::{Deserialize, Serialize};
+use sitl::world::Scenario;
+use std::path::Path;
+use std::sync::mpsc;
+use std::thread::JoinHandle;
+
+/// When and on how many flights the actor is validated. `Default`: never; the trial's policy
+/// is its last actor (the paper's).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, clap::Args)]
+#[serde(deny_unknown_fields, default)]
+pub struct Selection {
+    /// Validate the actor every this many training episodes and keep the best (0: keep the
+    /// last actor; paper: 0).
+    #[arg(long = "select-every", default_value_t = 0)]
+    pub every: usize,
+    /// The first training episode to validate at (earlier actors are not candidates).
+    #[arg(long = "select-from", default_value_t = 0)]
+    pub from: usize,
+    /// Validation flights per snapshot, half `basic`, half `frontier` (at least 2).
+    #[arg(long = "select-flights", default_value_t = 20)]
+    pub flights: usize,
+}
+
+impl Default for Selection {
+    fn default() -> Self {
+        Self {
+            every: 0,
+            from: 0,
+            flights: 20,
+        }
+    }
+}
+
+impl Selection {
+    /// Whether the actor after `episodes_done` training episodes is validated.
+    pub fn due(&self, episodes_done: usize) -> bool {
+        self.every > 0 && episodes_done >= self.from && episodes_done % self.every == 0
+    }
+}
+
+/// One snapshot's validation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Validation {
+    /// Training episodes done when the snapshot was taken.
+    pub episode: usize,
+    /// Flights that landed on the marker.
+    pub landed: usize,
+    /// Flights flown.
+    pub flights: usize,
+    /// Mean horizontal distance from the marker over the landed flights, m (NaN: none).
+    pub mean_landing_distance_m: f64,
+}
+
+impl Validation {
+    /// Whether `self`, validated after `other`, beats it: more landings, then a mean landing
+    /// distance no larger.
+    pub fn beats(&self, other: &Validation) -> bool {
+        match self.landed.cmp(&other.landed) {
+            std::cmp::Ordering::Greater => true,
+            std::cmp::Ordering::Less => false,
+            // NaN (nothing landed) on both sides is a tie too.
+            std::cmp::Ordering::Equal => {
+                !(self.mean_landing_distance_m > other.mean_landing_distance_m)
+            }
+        }
+    }
+}
+
+/// What a trial's validations chose.
+#[derive(Debug, Clone)]
+pub struct Selected {
+    /// Every snapshot's validation, in training order.
+    pub validations: Vec<Validation>,
+    /// The best snapshot's validation and actor (None: no snapshot was taken).
+    pub best: Option<(Validation, Mlp)>,
+}
+
+/// The validation thread of one trial.
+pub struct Selector {
+    snapshots: mpsc::Sender<(usize, Mlp)>,
+    worker: JoinHandle<Result<Selected, EvaluateError>>,
+}
+
+impl Selector {
+    /// Starts the thread that validates, with `flights` flights of `env`, the snapshots sent
+    /// to it; `seed` fixes the validation set. `contract` is the exported policy's.
+    pub fn start(
+        env: &EnvParams,
+        contract: Contract,
+        flights: usize,
+        seed: u64,
+    ) -> Result<Self, EvaluateError> {
+        let mut env = LandingEnv::new(env.clone())?;
+        let (snapshots, received) = mpsc::channel::<(usize, Mlp)>();
+        let worker = std::thread::spawn(move || {
+            let set = [
+                (Scenario::basic(), flights / 2, seed),
+                (Scenario::frontier(), flights - flights / 2, seed ^ 0x5e1ec7),
+            ];
+            let mut selected = Selected {
+                validations: Vec::new(),
+                best: None,
+            };
+            for (episode, mlp) in received {
+                let pilot = |message: String| EvaluateError::Pilot { trial: 0, message };
+                let bytes = policy::onnx::to_onnx_bytes(&mlp, &contract)
+                    .map_err(|e| pilot(e.to_string()))?;
+                let runtime = policy::Policy::from_bytes(&bytes, Path::new("snapshot.onnx"))
+                    .map_err(|e| pilot(e.to_string()))?;
+                let mut pilot = PolicyPilot(runtime);
+                let (mut landed, mut distance_m, mut flown) = (0usize, 0.0, 0usize);
+                for (scenario, n, seed) in &set {
+                    for i in 0..*n {
+                        let trial = fly_trial(
+                            &mut env,
+                            &mut pilot,
+                            scenario,
+                            flown,
+                            seed.wrapping_add(i as u64),
+                        )?;
+                        if trial.success() {
+                            landed += 1;
+                            distance_m += trial.end.landing_distance_m;
+                        }
+                        flown += 1;
+                    }
+                }
+                let validation = Validation {
+                    episode,
+                    landed,
+                    flights: flown,
+                    mean_landing_distance_m: if landed == 0 {
+                        f64::NAN
+                    } else {
+                        distance_m / landed as f64
+                    },
+                };
+                selected.validations.push(validation);
+                if selected
+                    .best
+                    .as_ref()
+                    .is_none_or(|(best, _)| validation.beats(best))
+                {
+                    selected.best = Some((validation, mlp));
+                }
+            }
+            Ok(selected)
+        });
+        Ok(Self { snapshots, worker })
+    }
+
+    /// Queues the actor after `episode` training episodes for validation.
+    pub fn validate(&self, episode: usize, mlp: Mlp) {
+        // A worker that stopped has an error, which `finish` returns.
+        let _ = self.snapshots.send((episode, mlp));
+    }
+
+    /// Waits for the queued validations; what they chose.
+    pub fn finish(self) -> Result<Selected, EvaluateError> {
+        drop(self.snapshots);
+        self.worker
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn v(episode: usize, landed: usize, distance_m: f64) -> Validation {
+        Validation {
+            episode,
+            landed,
+            flights: 20,
+            mean_landing_distance_m: distance_m,
+        }
+    }
+
+    #[test]
+    fn more_landings_win_then_the_closer_landings() {
+        assert!(v(2, 12, 0.5).beats(&v(1, 11, 0.1)));
+        assert!(!v(2, 11, 0.1).beats(&v(1, 12, 0.5)));
+        assert!(v(2, 12, 0.2).beats(&v(1, 12, 0.3)));
+        assert!(!v(2, 12, 0.4).beats(&v(1, 12, 0.3)));
+        assert!(v(2, 12, 0.3).beats(&v(1, 12, 0.3)), "a tie goes to the later");
+        assert!(v(2, 1, 0.9).beats(&v(1, 0, f64::NAN)));
+        assert!(v(2, 0, f64::NAN).beats(&v(1, 0, f64::NAN)));
+    }
+
+    #[test]
+    fn snapshots_are_due_every_n_episodes_from_the_first_candidate() {
+        let s = Selection {
+            every: 50,
+            from: 100,
+            flights: 4,
+        };
+        let due: Vec<usize> = (1..=300).filter(|&e| s.due(e)).collect();
+        assert_eq!(due, [100, 150, 200, 250, 300]);
+        assert!(!(1..=300).any(|e| Selection::default().due(e)));
+    }
+}
