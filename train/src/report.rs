@@ -89,7 +89,11 @@ pub fn write_selection(
         source,
     };
     let mut file = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
-    writeln!(file, "trial,episode,landed,flights,mean_landing_distance_m,chosen").map_err(io)?;
+    writeln!(
+        file,
+        "trial,episode,landed,flights,mean_landing_distance_m,chosen"
+    )
+    .map_err(io)?;
     for (trial, validations) in trials {
         let chosen = chosen(*trial);
         for v in *validations {

@@ -18,16 +18,16 @@
 
 use crate::baseline::PidParams;
 use crate::env::{EnvError, EnvParams, LandingEnv, RewardParams, Step, PRIVILEGED_LEN};
+use crate::evaluate::EvaluateError;
 use crate::evaluate::{PidPilot, Pilot};
 use crate::land_acl::{LandAcl, LandAclConfig, Proposal, Task, TaskType};
 use crate::learner::{Algo, Learner, Schedule};
+use crate::nets::ExportLayerError;
 use crate::replay::ReplayBuffer;
 use crate::sac::SacConfig;
 use crate::select::{Selection, Selector, Validation};
 use crate::td3::{Exploration, Td3Config};
 use crate::vec_env::VecEnv;
-use crate::evaluate::EvaluateError;
-use crate::nets::ExportLayerError;
 use lvs::layout::ObservationLayout;
 use policy::onnx::Mlp;
 use rand::{Rng, RngCore, SeedableRng};

@@ -200,7 +200,10 @@ mod tests {
         assert!(!v(2, 11, 0.1).beats(&v(1, 12, 0.5)));
         assert!(v(2, 12, 0.2).beats(&v(1, 12, 0.3)));
         assert!(!v(2, 12, 0.4).beats(&v(1, 12, 0.3)));
-        assert!(v(2, 12, 0.3).beats(&v(1, 12, 0.3)), "a tie goes to the later");
+        assert!(
+            v(2, 12, 0.3).beats(&v(1, 12, 0.3)),
+            "a tie goes to the later"
+        );
         assert!(v(2, 1, 0.9).beats(&v(1, 0, f64::NAN)));
         assert!(v(2, 0, f64::NAN).beats(&v(1, 0, f64::NAN)));
     }
