@@ -1,32 +1,28 @@
-//! The companion's handling of MAVLink datagrams on a `udpin:` link, socket-free: each
-//! datagram goes through `Link::receive_datagram` (decode, signature, lock onto the autopilot,
-//! source filter, telemetry cache) from one of two addresses (the autopilot's, a spoofer's).
-//! One link for the whole run (opening one starts two threads): its state carries over.
+//! The companion's handling of MAVLink datagrams on a `udpin:` link, without sockets or
+//! threads: each datagram goes through the link's core (`LinkCore::receive_datagram`: decode,
+//! signature, lock onto the autopilot, source filter, telemetry cache, ACKs) from one of two
+//! addresses (the autopilot's, a spoofer's), 10 ms apart. One core for the whole run: its state
+//! carries over.
 #![no_main]
 
 use std::net::SocketAddr;
-use std::sync::{Arc, OnceLock};
+use std::sync::Mutex;
+use std::time::Duration;
 
-use companion::address::MavlinkAddress;
-use companion::link::{Link, LinkConfig};
+use companion::link::{LinkConfig, LinkCore};
 use landing_fuzz::datagrams;
 use libfuzzer_sys::fuzz_target;
 
-fn link() -> &'static Arc<Link> {
-    static LINK: OnceLock<Arc<Link>> = OnceLock::new();
-    LINK.get_or_init(|| {
-        let address = MavlinkAddress::parse("udpin:127.0.0.1:0").expect("address");
-        Link::open(&address, LinkConfig::default(), None, false, None).expect("open the link")
-    })
-}
+static CORE: Mutex<Option<(LinkCore, Duration)>> = Mutex::new(None);
 
 fuzz_target!(|data: &[u8]| {
-    // Nothing listens at these ports: what the link sends to the autopilot goes nowhere.
     let senders: [SocketAddr; 2] = ["127.0.0.1:1".parse().unwrap(), "127.0.0.1:2".parse().unwrap()];
-    let link = link();
+    let mut guard = CORE.lock().unwrap_or_else(|e| e.into_inner());
+    let (core, now) = guard.get_or_insert_with(|| (LinkCore::new(LinkConfig::default(), None), Duration::ZERO));
     for d in datagrams(data) {
-        link.receive_datagram(&d.bytes, senders[usize::from(d.sender)]);
+        *now += Duration::from_millis(10);
+        let unix_us = 1_700_000_000_000_000 + now.as_micros() as u64;
+        core.receive_datagram(&d.bytes, senders[usize::from(d.sender)], *now, unix_us);
     }
-    let telemetry = link.telemetry();
-    let _ = (link.counts(), link.check(), telemetry.autopilot_time_s);
+    let _ = (core.counts(), core.check(*now), core.telemetry().autopilot_time_s);
 });
