@@ -66,6 +66,11 @@ pub struct RewardParams {
     /// since the previous step (default 0: eqs. 5-6 as written). A jittery policy swings the
     /// airframe, and with it the camera, from step to step, so that the LVS loses the marker.
     pub action_change_penalty: f32,
+    /// Subtracted from the reward of the step that touches down (on the plate or the ground):
+    /// this much times the horizontal distance between the UAV and the marker's centre then
+    /// (default 0: eqs. 5-6 as written, whose success reward pays a landing 0.7 m off the
+    /// centre as much as one on it).
+    pub touchdown_distance_per_m: f32,
 }
 
 impl Default for RewardParams {
@@ -78,6 +83,7 @@ impl Default for RewardParams {
             progress_per_m: 0.0,
             horizontal_progress_per_m: 0.0,
             action_change_penalty: 0.0,
+            touchdown_distance_per_m: 0.0,
         }
     }
 }
@@ -101,12 +107,22 @@ impl RewardParams {
         above as f32 / STATE_LEN as f32
     }
 
-    /// The reward of a step: eq. 5 with `end` the episode's end if this step ended it.
+    /// The reward of a step: eq. 5 with `end` the episode's end if this step ended it, less
+    /// the touchdown's distance term.
     pub fn reward(&self, lvs: &LvsOutput, end: Option<&EpisodeEnd>) -> f32 {
-        match end.map(|e| e.outcome) {
-            Some(Outcome::Success) => self.success,
-            Some(Outcome::Failure) => self.failure,
-            None => self.r_c(lvs) - self.step_penalty,
+        let Some(end) = end else {
+            return self.r_c(lvs) - self.step_penalty;
+        };
+        let outcome = match end.outcome {
+            Outcome::Success => self.success,
+            Outcome::Failure => self.failure,
+        };
+        // NaN: the episode did not end in a touchdown.
+        let touchdown_m = end.landing_distance_m;
+        if touchdown_m.is_finite() {
+            outcome - self.touchdown_distance_per_m * touchdown_m as f32
+        } else {
+            outcome
         }
     }
 }
@@ -718,6 +734,24 @@ mod tests {
         let failure = end(Outcome::Failure, EndReason::Timeout);
         assert_eq!(reward.reward(&lvs_output(state, 0), Some(&success)), 100.0);
         assert_eq!(reward.reward(&lvs_output(state, 0), Some(&failure)), -100.0);
+        // The touchdown term charges the distance of touchdowns only.
+        let precise = RewardParams {
+            touchdown_distance_per_m: 50.0,
+            ..RewardParams::default()
+        };
+        let lvs = lvs_output(state, 0);
+        assert_eq!(precise.reward(&lvs, Some(&success)), 95.0);
+        let off_plate = EpisodeEnd {
+            landing_distance_m: 1.5,
+            ..end(Outcome::Failure, EndReason::LandedOnGround)
+        };
+        assert_eq!(precise.reward(&lvs, Some(&off_plate)), -175.0);
+        let timeout = EpisodeEnd {
+            landing_distance_m: f64::NAN,
+            ..failure
+        };
+        assert_eq!(precise.reward(&lvs, Some(&timeout)), -100.0);
+        assert_eq!(precise.reward(&lvs, None), reward.reward(&lvs, None));
     }
 
     #[test]
