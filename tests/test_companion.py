@@ -12,6 +12,7 @@ import json
 import os
 import socket
 import subprocess
+import sys
 import threading
 import time
 
@@ -421,3 +422,33 @@ def test_the_policy_lands_on_the_moving_ugv(start_sitl, start_companion, tmp_pat
         assert rc == 0 and summary["outcome"] == "landed", (flight, c.stderr()[-3000:])
         assert event["outcome"] == "success" and event["reason"] == "landed_on_marker", flight
         assert event["landing_distance_m"] <= 0.8, flight
+
+
+def test_the_landing_picture_draws_the_saved_frames_with_their_marker_box(start_sitl, start_companion, tmp_path):
+    """`--frames-every 3` saves every third processed frame under the row's frame_seq, frames.csv
+    carries the marker's corners around its centre, and scripts/landing_picture.py draws a GIF of
+    every saved frame and a PNG from them."""
+    s = start_sitl("--once", "--scenario", "a", "--seed", "0", "--log", str(tmp_path / "flight.tlog"),
+                   connect=False)
+    c = start_companion(s.instance, tmp_path, landing_policy(), "--frames-every", "3")
+    rc, summary = c.wait(wall(150))
+    assert s.proc.wait(timeout=wall(15)) == 0 and rc == 0, c.stderr()[-3000:]
+    with open(c.dir / "frames.csv") as f:
+        rows = list(csv.DictReader(f))
+    saved = sorted(p.name for p in (c.dir / "frames").iterdir())
+    assert saved == [f"{int(r['frame_seq']):06}.png" for r in rows[::3]]
+    found = [r for r in rows if r["detected"] == "1"]
+    assert len(found) > 10
+    for r in found:
+        xs = [float(r[f"corner_{i}_x_px"]) for i in range(4)]
+        ys = [float(r[f"corner_{i}_y_px"]) for i in range(4)]
+        assert min(xs) < float(r["center_x_px"]) < max(xs) and min(ys) < float(r["center_y_px"]) < max(ys), r
+    assert all(r["corner_0_x_px"] == "" for r in rows if r["detected"] == "0")
+    gif, png = tmp_path / "landing.gif", tmp_path / "landing.png"
+    subprocess.run([sys.executable, str(ROOT / "scripts" / "landing_picture.py"), str(tmp_path / "flight.tlog"),
+                    str(c.dir), str(gif), str(png)], check=True, cwd=ROOT)
+    from PIL import Image
+    with Image.open(gif) as animation:
+        assert animation.n_frames == len(saved)
+        assert animation.size == Image.open(png).size
+        assert animation.size[0] > 3 * 240

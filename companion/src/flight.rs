@@ -96,6 +96,11 @@ pub struct FlyArgs {
     /// Write frames.csv (one row per control period), companion.log and summary.json here.
     #[arg(long, value_name = "DIR")]
     pub log_dir: Option<PathBuf>,
+    /// With --log-dir, also save every Nth processed camera frame, as received, as
+    /// DIR/frames/SEQ.png (SEQ: frames.csv's frame_seq), for the landing picture
+    /// (`scripts/landing_picture.py`).
+    #[arg(long, value_name = "N", requires = "log_dir", value_parser = clap::value_parser!(u64).range(1..))]
+    pub frames_every: Option<u64>,
     /// System ids of the ground stations whose messages are accepted besides the autopilot's
     /// (comma-separated) [default: 255]; everything else is dropped and counted.
     #[arg(long, value_name = "SYSID[,SYSID]", value_delimiter = ',')]
@@ -231,23 +236,45 @@ enum Phase {
     Done,
 }
 
-/// The per-frame CSV.
+/// The per-frame CSV, and every Nth frame's image.
 struct FrameLog {
     out: BufWriter<File>,
+    /// Where the images go, and N.
+    images: Option<(PathBuf, u64)>,
+    rows: u64,
 }
 
 impl FrameLog {
-    fn create(path: &Path, n_obs: usize) -> anyhow::Result<Self> {
+    /// frames.csv in `dir`, and with `frames_every` = Some(N) every Nth image in dir/frames/.
+    fn create(dir: &Path, n_obs: usize, frames_every: Option<u64>) -> anyhow::Result<Self> {
+        let path = dir.join("frames.csv");
         let mut out = BufWriter::new(
-            File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
+            File::create(&path).with_context(|| format!("cannot create {}", path.display()))?,
         );
         let obs: Vec<String> = (0..n_obs).map(|i| format!("obs_{i}")).collect();
+        let corners: Vec<String> = (0..4)
+            .map(|i| format!("corner_{i}_x_px,corner_{i}_y_px"))
+            .collect();
         writeln!(
             out,
-            "t_s,frame_seq,frame_t_s,phase,detected,center_x_px,center_y_px,{},action_0,action_1,action_2,velocity_n_m_s,velocity_e_m_s,velocity_d_m_s,sent,latency_us,acquisition_us",
-            obs.join(",")
+            "t_s,frame_seq,frame_t_s,phase,detected,center_x_px,center_y_px,{},action_0,action_1,action_2,velocity_n_m_s,velocity_e_m_s,velocity_d_m_s,sent,latency_us,acquisition_us,{}",
+            obs.join(","),
+            corners.join(",")
         )?;
-        Ok(Self { out })
+        let images = match frames_every {
+            Some(every) => {
+                let frames = dir.join("frames");
+                std::fs::create_dir_all(&frames)
+                    .with_context(|| format!("cannot create {}", frames.display()))?;
+                Some((frames, every))
+            }
+            None => None,
+        };
+        Ok(Self {
+            out,
+            images,
+            rows: 0,
+        })
     }
 }
 
@@ -257,6 +284,8 @@ struct Row<'a> {
     phase: Phase,
     detected: bool,
     center_px: Option<[f32; 2]>,
+    /// The marker's four corners in the frame, when found.
+    corners_px: Option<[[f32; 2]; 4]>,
     observation: &'a [f32],
     action: Option<[f32; 3]>,
     velocity: Option<[f32; 3]>,
@@ -270,9 +299,13 @@ fn write_row(log: &mut Option<FrameLog>, r: &Row) -> anyhow::Result<()> {
     let Some(log) = log else { return Ok(()) };
     let opt = |v: Option<f32>| v.map_or(String::new(), |v| v.to_string());
     let obs: Vec<String> = r.observation.iter().map(|v| v.to_string()).collect();
+    let corners = match r.corners_px {
+        Some(c) => c.map(|[x, y]| format!("{x:.1},{y:.1}")).join(","),
+        None => ",,,,,,,".to_string(),
+    };
     writeln!(
         log.out,
-        "{:.3},{},{:.3},{:?},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+        "{:.3},{},{:.3},{:?},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
         r.t_s,
         r.frame.sequence,
         r.frame.timestamp_us as f64 / 1e6,
@@ -291,8 +324,19 @@ fn write_row(log: &mut Option<FrameLog>, r: &Row) -> anyhow::Result<()> {
         opt(r.velocity.map(|v| v[2])),
         u8::from(r.sent),
         r.latency_us,
-        r.acquisition_us.map_or(String::new(), |us| us.to_string())
+        r.acquisition_us.map_or(String::new(), |us| us.to_string()),
+        corners
     )?;
+    if let Some((dir, every)) = &log.images {
+        if log.rows % every == 0 {
+            let path = dir.join(format!("{:06}.png", r.frame.sequence));
+            r.frame
+                .image
+                .save(&path)
+                .with_context(|| format!("cannot write {}", path.display()))?;
+        }
+    }
+    log.rows += 1;
     Ok(())
 }
 
@@ -371,6 +415,8 @@ struct Period {
     detected: bool,
     /// The marker's centre in the frame, pixels, when found.
     center_px: Option<[f32; 2]>,
+    /// Its four corners, pixels, when found.
+    corners_px: Option<[[f32; 2]; 4]>,
     action: PolicyOutput,
     frame: CameraFrame,
     t_s: f64,
@@ -435,7 +481,8 @@ impl Flight {
         let t_s = telemetry.autopilot_time_s.unwrap_or(0.0);
         Ok(Some(Period {
             detected,
-            center_px: step.lvs.detection.map(|d| d.center_px),
+            center_px: step.lvs.detection.as_ref().map(|d| d.center_px),
+            corners_px: step.lvs.detection.as_ref().map(|d| d.corners_px),
             action,
             frame,
             t_s,
@@ -477,6 +524,7 @@ impl Flight {
             phase: self.phase,
             detected: p.detected,
             center_px: p.center_px,
+            corners_px: p.corners_px,
             observation: self.control.observation(),
             action: p.action.ok().map(|a| a.action),
             velocity,
@@ -848,8 +896,9 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<Summary> {
     .map_err(|e| anyhow::anyhow!("--camera: {e}"))?;
     let log = match &args.log_dir {
         Some(dir) => Some(FrameLog::create(
-            &dir.join("frames.csv"),
+            dir,
             contract.layout.n_values(),
+            args.frames_every,
         )?),
         None => None,
     };
@@ -955,6 +1004,7 @@ mod tests {
             dry_run_s: None,
             tlog: None,
             log_dir: None,
+            frames_every: None,
             gcs: Some(vec![250, 255]),
             signing: SigningArgs::default(),
         };
