@@ -79,6 +79,23 @@ impl ObservationLayout {
     }
 }
 
+impl ObservationLayout {
+    /// The range of each value, in order: the 3x3 state in [0, 1], the rangefinder in
+    /// [0, RANGE_OUT_OF_RANGE_M], the time unseen in [0, UNSEEN_CAP_S]; velocities and offsets
+    /// are estimates without a bound (+-infinity).
+    pub fn bounds(self) -> Vec<[f32; 2]> {
+        self.fields()
+            .iter()
+            .map(|field| match *field {
+                f if f.starts_with("lvs_") => [0.0, 1.0],
+                "range_m" => [0.0, RANGE_OUT_OF_RANGE_M],
+                "marker_unseen_s" => [0.0, UNSEEN_CAP_S],
+                _ => [f32::NEG_INFINITY, f32::INFINITY],
+            })
+            .collect()
+    }
+}
+
 /// Builds a layout's observations frame by frame: keeps the marker's track.
 #[derive(Clone, Debug)]
 pub struct Observer {
@@ -162,7 +179,17 @@ mod tests {
             if layout != ObservationLayout::Lvs9 {
                 assert_eq!(obs[9..13], [RANGE_OUT_OF_RANGE_M, 1.0, 0.0, -0.5]);
             }
+            let bounds = layout.bounds();
+            assert_eq!(bounds.len(), layout.n_values());
+            assert!(obs
+                .iter()
+                .zip(&bounds)
+                .all(|(v, [low, high])| low <= v && v <= high));
         }
+        let track = ObservationLayout::Lvs9Track.bounds();
+        assert_eq!(track[9], [0.0, RANGE_OUT_OF_RANGE_M]);
+        assert_eq!(track[17], [0.0, UNSEEN_CAP_S]);
+        assert_eq!(track[10], [f32::NEG_INFINITY, f32::INFINITY]);
         assert_eq!(ObservationLayout::Lvs9.n_values(), 9);
         assert_eq!(ObservationLayout::Lvs9Track.n_values(), 18);
         assert_eq!(ObservationLayout::from_name("lvs10"), None);
