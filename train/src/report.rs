@@ -63,6 +63,30 @@ pub fn metrics_row(r: &EpisodeRecord, wall_s: f64) -> String {
     )
 }
 
+/// One JSON line of `train --progress-json` (no newline): the row of `metrics.csv` as an
+/// object, NaN as null.
+pub fn progress_json(r: &EpisodeRecord, wall_s: f64) -> String {
+    let finite = |v: f64| v.is_finite().then_some(v);
+    serde_json::json!({
+        "trial": r.trial,
+        "episode": r.episode,
+        "phase": r.phase.name(),
+        "task_type": r.task_type.name(),
+        "task": r.task,
+        "return": finite(f64::from(r.episode_return)),
+        "success": r.success,
+        "reason": r.reason,
+        "landing_distance_m": finite(r.landing_distance_m),
+        "steps": r.steps,
+        "dd_loss": finite(f64::from(r.dd_loss)),
+        "critic_loss": finite(f64::from(r.critic_loss)),
+        "actor_loss": finite(f64::from(r.actor_loss)),
+        "task_type_after": r.task_type_after.name(),
+        "wall_s": wall_s,
+    })
+    .to_string()
+}
+
 /// Writes `metrics.csv` from (record, wall seconds since the start) pairs.
 pub fn write_metrics(path: &Path, rows: &[(EpisodeRecord, f64)]) -> Result<(), ReportError> {
     let io = |source| ReportError::Io {
@@ -351,5 +375,38 @@ mod tests {
         let band = mean_band(&[vec![1.0, 2.0], vec![3.0]]);
         assert_eq!(band[0], (2.0, 1.0, 3.0));
         assert_eq!(band[1], (2.0, 2.0, 2.0));
+    }
+
+    #[test]
+    fn a_progress_line_is_the_metrics_row_as_json_with_nan_as_null() {
+        use crate::land_acl::TaskType;
+        use sitl::world::EndReason;
+        let record = EpisodeRecord {
+            trial: 1,
+            episode: 12,
+            phase: Phase::Train,
+            task_type: TaskType::Basic,
+            task: TaskType::Basic.critical(),
+            probability: 0.5,
+            draws: 2,
+            episode_return: -42.5,
+            success: false,
+            reason: EndReason::Timeout,
+            landing_distance_m: f64::NAN,
+            steps: 300,
+            dd_loss: 0.25,
+            critic_loss: 3.0,
+            actor_loss: f32::NAN,
+            task_type_after: TaskType::Default,
+        };
+        let line: serde_json::Value = serde_json::from_str(&progress_json(&record, 7.5)).unwrap();
+        assert_eq!(line["episode"], 12);
+        assert_eq!(line["phase"], "train");
+        assert_eq!(line["reason"], "timeout");
+        assert_eq!(line["return"], -42.5);
+        assert_eq!(line["task"]["v_ugv_m_s"], 1.0);
+        assert!(line["landing_distance_m"].is_null() && line["actor_loss"].is_null());
+        assert_eq!(line["task_type_after"], "default");
+        assert_eq!(line["wall_s"], 7.5);
     }
 }

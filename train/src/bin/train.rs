@@ -51,6 +51,11 @@ struct RunArgs {
     /// preset, which are flags).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Also print every episode as a JSON line on stdout (the row of metrics.csv as an object),
+    /// and at the end one line {"done": ...} with the policy's path: for schedulers such as
+    /// `scripts/sweep`.
+    #[arg(long)]
+    progress_json: bool,
 }
 
 /// The algorithm named on the command line, before clap parses it (the flags differ by
@@ -375,6 +380,12 @@ fn run() -> Result<()> {
             writeln!(live, "{}", report::metrics_row(&record, wall_s))
                 .and_then(|_| live.flush())
                 .with_context(|| format!("cannot write {}", metrics_path.display()))?;
+            if run.progress_json {
+                let mut stdout = std::io::stdout().lock();
+                writeln!(stdout, "{}", report::progress_json(&record, wall_s))
+                    .and_then(|_| stdout.flush())
+                    .context("cannot write the progress to stdout")?;
+            }
             rows.push((record, wall_s));
         }
         Ok::<_, anyhow::Error>(
@@ -438,6 +449,16 @@ fn run() -> Result<()> {
     report::plot_learning_curve(&out.join("learning_curve.png"), &rows, config.trials)?;
     report::plot_dd_loss(&out.join("dd_loss.png"), &rows, config.trials)?;
     let summary = report::summary(&rows);
+    if run.progress_json {
+        let done = serde_json::json!({
+            "done": true,
+            "policy": policy_path,
+            "trial": best,
+            "wall_s": started.elapsed().as_secs_f64(),
+            "selected_episode": policy.policy.chosen.map(|c| c.episode),
+        });
+        println!("{done}");
+    }
     let chosen = policy
         .policy
         .chosen
