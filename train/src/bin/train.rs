@@ -455,7 +455,12 @@ fn run() -> Result<()> {
             "policy": policy_path,
             "trial": best,
             "wall_s": started.elapsed().as_secs_f64(),
-            "selected_episode": policy.policy.chosen.map(|c| c.episode),
+            "selected": policy.policy.chosen.map(|c| serde_json::json!({
+                "episode": c.episode,
+                "landed": c.landed,
+                "flights": c.flights,
+                "mean_landing_distance_m": c.mean_landing_distance_m.is_finite().then_some(c.mean_landing_distance_m),
+            })),
         });
         println!("{done}");
     }
