@@ -337,8 +337,8 @@ impl TrainConfig {
 pub struct TrialPolicy {
     /// The exported actor: the chosen snapshot's with a selection, else the last.
     pub mlp: Mlp,
-    /// Every snapshot's validation (empty without a selection).
-    pub validations: Vec<Validation>,
+    /// Every snapshot's validation and actor (empty without a selection).
+    pub snapshots: Vec<(Validation, Mlp)>,
     /// The chosen snapshot's validation (None without a selection).
     pub chosen: Option<Validation>,
 }
@@ -544,18 +544,18 @@ impl Trial {
         let Some(selector) = self.selector else {
             return Ok(TrialPolicy {
                 mlp: last,
-                validations: Vec::new(),
+                snapshots: Vec::new(),
                 chosen: None,
             });
         };
         let selected = selector.finish()?;
-        let (chosen, mlp) = match selected.best {
-            Some((validation, mlp)) => (Some(validation), mlp),
+        let (chosen, mlp) = match selected.best.map(|i| &selected.snapshots[i]) {
+            Some((validation, mlp)) => (Some(*validation), mlp.clone()),
             None => (None, last),
         };
         Ok(TrialPolicy {
             mlp,
-            validations: selected.validations,
+            snapshots: selected.snapshots,
             chosen,
         })
     }

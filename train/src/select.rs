@@ -86,10 +86,10 @@ impl Validation {
 /// What a trial's validations chose.
 #[derive(Debug, Clone)]
 pub struct Selected {
-    /// Every snapshot's validation, in training order.
-    pub validations: Vec<Validation>,
-    /// The best snapshot's validation and actor (None: no snapshot was taken).
-    pub best: Option<(Validation, Mlp)>,
+    /// Every snapshot's validation and actor, in training order.
+    pub snapshots: Vec<(Validation, Mlp)>,
+    /// The index in `snapshots` of the best (None: no snapshot was taken).
+    pub best: Option<usize>,
 }
 
 /// The validation thread of one trial.
@@ -115,7 +115,7 @@ impl Selector {
                 (Scenario::frontier(), flights - flights / 2, seed ^ 0x5e1ec7),
             ];
             let mut selected = Selected {
-                validations: Vec::new(),
+                snapshots: Vec::new(),
                 best: None,
             };
             for (episode, mlp) in received {
@@ -152,14 +152,13 @@ impl Selector {
                         distance_m / landed as f64
                     },
                 };
-                selected.validations.push(validation);
                 if selected
                     .best
-                    .as_ref()
-                    .is_none_or(|(best, _)| validation.beats(best))
+                    .is_none_or(|best| validation.beats(&selected.snapshots[best].0))
                 {
-                    selected.best = Some((validation, mlp));
+                    selected.best = Some(selected.snapshots.len());
                 }
+                selected.snapshots.push((validation, mlp));
             }
             Ok(selected)
         });

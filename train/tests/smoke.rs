@@ -246,13 +246,13 @@ fn a_policy_selection_validates_snapshots_beside_training_and_exports_the_chosen
     }
     let selected = trial.into_policy().unwrap();
     // Episode 2 is due, and the last actor is always a candidate.
-    let episodes: Vec<usize> = selected.validations.iter().map(|v| v.episode).collect();
+    let episodes: Vec<usize> = selected.snapshots.iter().map(|(v, _)| v.episode).collect();
     assert_eq!(episodes, [2, 3]);
-    assert!(selected.validations.iter().all(|v| v.flights == 2));
+    assert!(selected.snapshots.iter().all(|(v, _)| v.flights == 2));
     let best = selected
-        .validations
+        .snapshots
         .iter()
-        .copied()
+        .map(|(v, _)| *v)
         .reduce(|best, v| if v.beats(&best) { v } else { best })
         .unwrap();
     assert_eq!(selected.chosen.map(|c| c.episode), Some(best.episode));
@@ -268,7 +268,9 @@ fn a_policy_selection_validates_snapshots_beside_training_and_exports_the_chosen
     }
     let stopped = stopped.into_policy().unwrap();
     assert_eq!(stopped.mlp, selected.mlp);
-    assert!(stopped.validations.is_empty() && stopped.chosen.is_none());
+    assert!(stopped.snapshots.is_empty() && stopped.chosen.is_none());
+    let (_, kept) = &selected.snapshots[episodes.iter().position(|&e| e == best.episode).unwrap()];
+    assert_eq!(kept, &stopped.mlp, "every snapshot is kept as it was");
 
     config.selection.every = 10;
     config.selection.flights = 1;

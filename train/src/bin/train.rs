@@ -437,10 +437,39 @@ fn run() -> Result<()> {
     policy::onnx::export(&policy.policy.mlp, &contract, &policy_path)
         .with_context(|| format!("cannot write {}", policy_path.display()))?;
     if config.selection.every > 0 {
+        // Every validated snapshot, beside the chosen one, for a later look at the run.
+        let dir = out.join("snapshots");
+        std::fs::create_dir_all(&dir)
+            .with_context(|| format!("cannot create {}", dir.display()))?;
+        for t in &trials {
+            for (v, mlp) in &t.policy.snapshots {
+                let path = dir.join(format!("trial{}-episode{:05}.onnx", t.index, v.episode));
+                let mut snapshot = contract.clone();
+                snapshot.provenance.remove("selected");
+                snapshot
+                    .provenance
+                    .insert("snapshot".to_string(), describe(v));
+                snapshot.provenance.insert(
+                    "seed".to_string(),
+                    config.seed.wrapping_add(t.index as u64).to_string(),
+                );
+                snapshot.provenance.insert(
+                    "trial".to_string(),
+                    format!("{} of {}", t.index, config.trials),
+                );
+                policy::onnx::export(mlp, &snapshot, &path)
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+            }
+        }
         let path = out.join("selection.csv");
+        let validations: Vec<Vec<Validation>> = trials
+            .iter()
+            .map(|t| t.policy.snapshots.iter().map(|(v, _)| *v).collect())
+            .collect();
         let validations: Vec<_> = trials
             .iter()
-            .map(|t| (t.index, &t.policy.validations[..]))
+            .zip(&validations)
+            .map(|(t, v)| (t.index, &v[..]))
             .collect();
         report::write_selection(&path, &validations, |trial| {
             trials.iter().find(|t| t.index == trial)?.policy.chosen
