@@ -6,6 +6,10 @@ cluster started with `ray start --head` (the `train` binary must be at the same 
 node). Each trial reserves one CPU.
 
     scripts/sweep --episodes 400 --seeds 1,2,3 --grid td3.actor_lr=1e-4,3e-4 [--asha] --out out/sweep
+    scripts/sweep --learners sac:none,td3:none,td3:land-acl --seeds 1,2 --evaluate a,b --out out/t4
+
+With --evaluate, a finished trial also flies its policy with `evaluate` (100 trials from seed
+1000 by default) and keeps the summaries as eval-SCENARIO.json in its run directory.
 
 Writes OUT/results.csv (one row per trial: its configuration, last metrics, policy or error),
 OUT/best.json (the best trial's configuration and policy, by the metric) and
@@ -75,7 +79,8 @@ def train_trial(config):
     trial_dir.mkdir(parents=True, exist_ok=True)
     run_dir = trial_dir / "run"
     (trial_dir / "config.toml").write_text(config_toml(config["params"]))
-    cmd = [config["train_bin"], "--algo", config["algo"], "--curriculum", config["curriculum"],
+    algo, curriculum = config["learner"].split(":")
+    cmd = [config["train_bin"], "--algo", algo, "--curriculum", curriculum,
            "--preset", config["preset"], "--episodes", str(config["episodes"]), "--seed", str(config["seed"]),
            "--config", str(trial_dir / "config.toml"), "--out", str(run_dir), "--progress-json"]
     stderr_path = trial_dir / "train.stderr"
@@ -108,14 +113,30 @@ def train_trial(config):
     selected = done.get("selected") or {}
     metrics.update(policy=str(run_dir / "policy.onnx"), selected_episode=selected.get("episode"),
                    validation_landed=selected.get("landed"))
+    for scenario in config["evaluate"]:
+        summary = evaluate(config, run_dir / "policy.onnx", scenario)
+        (run_dir / f"eval-{scenario}.json").write_text(json.dumps(summary) + "\n")
+        metrics[f"{scenario}_success_rate"] = summary["success_rate"]
+        metrics[f"{scenario}_landing_distance_m"] = summary["landing_distance_m"]["mean"]
     tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(run_dir)))
+
+
+def evaluate(config, policy, scenario):
+    """`evaluate --json` of the trial's policy on `scenario`: its summary."""
+    cmd = [config["evaluate_bin"], "--policy", str(policy), "--scenario", scenario, "--trials",
+           str(config["eval_trials"]), "--seed", str(config["eval_seed"]), "--threads", "1", "--json"]
+    run = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=die_with_parent)
+    if run.returncode != 0:
+        lines = run.stderr.strip().splitlines()
+        raise RuntimeError(f"evaluate {scenario} exited with {run.returncode}: {lines[-1] if lines else 'no output'}")
+    return json.loads(run.stdout)
 
 
 def parse(argv):
     p = argparse.ArgumentParser(prog="sweep", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--algo", default="td3", choices=["td3", "sac"])
-    p.add_argument("--curriculum", default="land-acl", choices=["land-acl", "none"])
+    p.add_argument("--learners", default="td3:land-acl",
+                   help="comma-separated ALGO:CURRICULUM (td3|sac : land-acl|none), a grid axis")
     p.add_argument("--preset", default="scratch")
     p.add_argument("--episodes", type=int, default=400)
     p.add_argument("--seeds", default="1", help="comma-separated seeds, one trial each (a grid axis)")
@@ -126,17 +147,29 @@ def parse(argv):
     p.add_argument("--samples", type=int, default=1, help="Tune's num_samples: draws of the search space")
     p.add_argument("--asha", action="store_true", help=f"stop poor trials early (ASHA on {METRIC})")
     p.add_argument("--address", help="a Ray cluster's address (default: a local Ray on this machine)")
-    p.add_argument("--train-bin", default=str(ROOT / "target" / "release" / "train"))
+    p.add_argument("--evaluate", default="", help="scenarios each finished trial's policy flies, e.g. a,b")
+    p.add_argument("--eval-trials", type=int, default=100)
+    p.add_argument("--eval-seed", type=int, default=1000)
+    p.add_argument("--train-bin", default=str(ROOT / "target" / "release" / "train"),
+                   help="the train binary (evaluate is taken from the same folder)")
     p.add_argument("--out", default="out/sweep")
     args = p.parse_args(argv)
     try:
         args.seeds = [int(s) for s in args.seeds.split(",")]
+        args.learners = args.learners.split(",")
+        for learner in args.learners:
+            algo, curriculum = learner.split(":")
+            if algo not in ("td3", "sac") or curriculum not in ("land-acl", "none"):
+                raise ValueError(f"learner {learner}")
+        args.evaluate = [s for s in args.evaluate.split(",") if s]
         grid = {k: [value(v) for v in vs.split(",")] for k, vs in (g.split("=", 1) for g in args.grid)}
         uniform = {k: tuple(float(x) for x in r.split(":")) for k, r in (u.split("=", 1) for u in args.uniform)}
     except ValueError as e:
-        p.error(f"bad search space ({e}): use --seeds 1,2 --grid KEY=V1,V2 --uniform KEY=LOW:HIGH")
-    if not os.access(args.train_bin, os.X_OK):
-        p.error(f"no train binary at {args.train_bin} (cargo build --release --workspace --bins)")
+        p.error(f"bad search space ({e}): use --learners td3:land-acl,sac:none --seeds 1,2 "
+                "--grid KEY=V1,V2 --uniform KEY=LOW:HIGH")
+    for binary in [args.train_bin] + ([str(Path(args.train_bin).parent / "evaluate")] if args.evaluate else []):
+        if not os.access(binary, os.X_OK):
+            p.error(f"no binary at {binary} (cargo build --release --workspace --bins)")
     args.space = {**{k: tune.grid_search(v) for k, v in grid.items()},
                   **{k: tune.uniform(lo, hi) for k, (lo, hi) in uniform.items()}}
     return args
@@ -147,9 +180,11 @@ def main(argv):
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     ray.init(address=args.address, include_dashboard=False, log_to_driver=False)
-    config = {"train_bin": str(Path(args.train_bin).resolve()), "algo": args.algo,
-              "curriculum": args.curriculum, "preset": args.preset, "episodes": args.episodes,
-              "seed": tune.grid_search(args.seeds), "params": args.space}
+    train_bin = Path(args.train_bin).resolve()
+    config = {"train_bin": str(train_bin), "evaluate_bin": str(train_bin.parent / "evaluate"),
+              "learner": tune.grid_search(args.learners), "preset": args.preset, "episodes": args.episodes,
+              "seed": tune.grid_search(args.seeds), "params": args.space, "evaluate": args.evaluate,
+              "eval_trials": args.eval_trials, "eval_seed": args.eval_seed}
     scheduler = ASHAScheduler(max_t=args.episodes, grace_period=max(1, args.episodes // 4)) if args.asha else None
     tuner = tune.Tuner(
         tune.with_resources(train_trial, {"cpu": 1}),
@@ -164,10 +199,13 @@ def main(argv):
         params = {f"param.{k}": v for k, v in r.config["params"].items()}
         metrics = r.metrics or {}
         policy = Path(r.checkpoint.path) / "policy.onnx" if r.checkpoint else None
-        rows.append({"trial": r.path and Path(r.path).name, "seed": r.config["seed"], **params,
+        algo, curriculum = r.config["learner"].split(":")
+        evaluated = {k: v for k, v in metrics.items() if k.endswith(("_success_rate", "_landing_distance_m"))}
+        rows.append({"trial": r.path and Path(r.path).name, "algo": algo, "curriculum": curriculum,
+                     "seed": r.config["seed"], **params,
                      "status": "error" if r.error else ("done" if policy else "stopped early"),
                      "episodes": metrics.get("episode"), METRIC: metrics.get(METRIC),
-                     "validation_landed": metrics.get("validation_landed"),
+                     "validation_landed": metrics.get("validation_landed"), **evaluated,
                      "policy": str(policy) if policy else "", "error": str(r.error).strip().splitlines()[-1] if r.error else ""})
     keys = list(dict.fromkeys(k for row in rows for k in row))
     with open(out / "results.csv", "w", newline="") as f:

@@ -1,5 +1,6 @@
-"""Summarises the runs scripts/table4 wrote in DIR (ALGO-CURRICULUM-SEED.eval-SCENARIO.json, the
-training's metrics.csv) as a markdown table: per learner, the mean and the range over seeds."""
+"""Summarises the sweep scripts/table4 ran into DIR (results.csv; each trial's run directory with
+eval-a.json, eval-b.json and the training's metrics.csv) as a markdown table: per learner, the
+mean and the range over seeds."""
 
 import csv
 import json
@@ -22,21 +23,23 @@ def spread(values, fmt):
 def main():
     out = Path(sys.argv[1])
     runs = defaultdict(list)
-    for path in sorted(out.glob("*.eval-b.json")):
-        name = path.name.removesuffix(".eval-b.json")
-        algo, rest = name.split("-", 1)
-        curriculum, seed = rest.rsplit("-", 1)
-        if (algo, curriculum) not in NAMES:
+    with open(out / "results.csv") as f:
+        trials = list(csv.DictReader(f))
+    for t in trials:
+        if not t["policy"]:
+            print(f"table4: {t['algo']} + {t['curriculum']}, seed {t['seed']}: {t['status']} {t['error']}",
+                  file=sys.stderr)
             continue
-        b = json.loads(path.read_text())
-        a = json.loads((out / f"{name}.eval-a.json").read_text())
-        with open(out / name / "metrics.csv") as f:
+        run = Path(t["policy"]).parent
+        a = json.loads((run / "eval-a.json").read_text())
+        b = json.loads((run / "eval-b.json").read_text())
+        with open(run / "metrics.csv") as f:
             rows = [r for r in csv.DictReader(f) if r["phase"] == "train"]
-        config = (out / name / "config.toml").read_text()
+        config = (run / "config.toml").read_text()
         preset = next((line.split("=", 1)[1].strip().strip('"') for line in config.splitlines()
                        if line.startswith("preset")), "?")
-        runs[(algo, curriculum)].append({
-            "seed": seed, "a": a, "b": b, "preset": preset,
+        runs[(t["algo"], t["curriculum"])].append({
+            "seed": t["seed"], "a": a, "b": b, "preset": preset,
             "train_success": sum(int(r["success"]) for r in rows) / len(rows),
             "wall_s": float(rows[-1]["wall_s"]) if rows else None,
         })
