@@ -121,6 +121,7 @@ class LandingVectorEnv(VectorEnv):
         overrides = _overrides(layout, camera, max_episode_s, env, policy)
         self._envs = _native.BatchEnv(num_envs, threads, scenario, preset, overrides)
         self.num_envs = num_envs
+        self.render_mode = None  # the frames of a batch are not rendered
         probe = _native.Env(scenario, preset, overrides)
         self.single_observation_space, self.single_action_space = _spaces(probe)
         self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, num_envs)
