@@ -3,8 +3,7 @@
 //! learning curve (Figure 9a: mean and spread over trials) and the discriminator's loss
 //! (Figure 9b).
 
-use crate::run::{EpisodeRecord, Phase};
-use crate::select::Validation;
+use crate::run::{EpisodeRecord, Phase, TrialPolicy};
 use std::io::Write;
 use std::path::Path;
 
@@ -101,13 +100,9 @@ pub fn write_metrics(path: &Path, rows: &[(EpisodeRecord, f64)]) -> Result<(), R
     file.flush().map_err(io)
 }
 
-/// Writes `selection.csv`: per trial, every validated snapshot (`select` module) and whether
-/// it is the trial's chosen one.
-pub fn write_selection(
-    path: &Path,
-    trials: &[(usize, &[Validation])],
-    chosen: impl Fn(usize) -> Option<Validation>,
-) -> Result<(), ReportError> {
+/// Writes `selection.csv`: for each (trial index, its policy), every validated snapshot
+/// (`select` module) and whether it is the trial's chosen one.
+pub fn write_selection(path: &Path, trials: &[(usize, &TrialPolicy)]) -> Result<(), ReportError> {
     let io = |source| ReportError::Io {
         path: path.display().to_string(),
         source,
@@ -118,9 +113,9 @@ pub fn write_selection(
         "trial,episode,landed,flights,mean_landing_distance_m,chosen"
     )
     .map_err(io)?;
-    for (trial, validations) in trials {
-        let chosen = chosen(*trial);
-        for v in *validations {
+    for (trial, policy) in trials {
+        for (v, _) in &policy.snapshots {
+            let chosen = policy.chosen.is_some_and(|c| c.episode == v.episode);
             writeln!(
                 file,
                 "{trial},{},{},{},{},{}",
@@ -128,7 +123,7 @@ pub fn write_selection(
                 v.landed,
                 v.flights,
                 v.mean_landing_distance_m,
-                u8::from(chosen.is_some_and(|c| c.episode == v.episode))
+                u8::from(chosen)
             )
             .map_err(io)?;
         }

@@ -437,43 +437,7 @@ fn run() -> Result<()> {
     policy::onnx::export(&policy.policy.mlp, &contract, &policy_path)
         .with_context(|| format!("cannot write {}", policy_path.display()))?;
     if config.selection.every > 0 {
-        // Every validated snapshot, beside the chosen one, for a later look at the run.
-        let dir = out.join("snapshots");
-        std::fs::create_dir_all(&dir)
-            .with_context(|| format!("cannot create {}", dir.display()))?;
-        for t in &trials {
-            for (v, mlp) in &t.policy.snapshots {
-                let path = dir.join(format!("trial{}-episode{:05}.onnx", t.index, v.episode));
-                let mut snapshot = contract.clone();
-                snapshot.provenance.remove("selected");
-                snapshot
-                    .provenance
-                    .insert("snapshot".to_string(), describe(v));
-                snapshot.provenance.insert(
-                    "seed".to_string(),
-                    config.seed.wrapping_add(t.index as u64).to_string(),
-                );
-                snapshot.provenance.insert(
-                    "trial".to_string(),
-                    format!("{} of {}", t.index, config.trials),
-                );
-                policy::onnx::export(mlp, &snapshot, &path)
-                    .with_context(|| format!("cannot write {}", path.display()))?;
-            }
-        }
-        let path = out.join("selection.csv");
-        let validations: Vec<Vec<Validation>> = trials
-            .iter()
-            .map(|t| t.policy.snapshots.iter().map(|(v, _)| *v).collect())
-            .collect();
-        let validations: Vec<_> = trials
-            .iter()
-            .zip(&validations)
-            .map(|(t, v)| (t.index, &v[..]))
-            .collect();
-        report::write_selection(&path, &validations, |trial| {
-            trials.iter().find(|t| t.index == trial)?.policy.chosen
-        })?;
+        write_selection(out, &trials, &contract, &config)?;
     }
     report::plot_learning_curve(&out.join("learning_curve.png"), &rows, config.trials)?;
     report::plot_dd_loss(&out.join("dd_loss.png"), &rows, config.trials)?;
@@ -504,6 +468,41 @@ fn run() -> Result<()> {
         summary,
         policy_path.display()
     );
+    Ok(())
+}
+
+/// A policy selection's records: every validated snapshot as
+/// DIR/snapshots/trial<i>-episode<N>.onnx (its provenance says which, instead of the chosen
+/// one's), and DIR/selection.csv.
+fn write_selection(
+    out: &std::path::Path,
+    trials: &[TrialResult],
+    contract: &policy::Contract,
+    config: &TrainConfig,
+) -> Result<()> {
+    let dir = out.join("snapshots");
+    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    for t in trials {
+        let mut snapshot = contract.clone();
+        let provenance = &mut snapshot.provenance;
+        provenance.remove("selected");
+        let seed = config.seed.wrapping_add(t.index as u64);
+        provenance.insert("seed".to_string(), seed.to_string());
+        provenance.insert(
+            "trial".to_string(),
+            format!("{} of {}", t.index, config.trials),
+        );
+        for (v, mlp) in &t.policy.snapshots {
+            snapshot
+                .provenance
+                .insert("snapshot".to_string(), describe(v));
+            let path = dir.join(format!("trial{}-episode{:05}.onnx", t.index, v.episode));
+            policy::onnx::export(mlp, &snapshot, &path)
+                .with_context(|| format!("cannot write {}", path.display()))?;
+        }
+    }
+    let policies: Vec<_> = trials.iter().map(|t| (t.index, &t.policy)).collect();
+    report::write_selection(&out.join("selection.csv"), &policies)?;
     Ok(())
 }
 
