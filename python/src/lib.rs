@@ -20,34 +20,21 @@ fn invalid(e: impl std::fmt::Display) -> PyErr {
 /// `preset`'s environment (a `train` preset: paper, scratch, fast), with the fields of the JSON
 /// object `overrides` in place of its own (the layout of train's `[env]` section).
 fn env_params(preset: &str, overrides: &str) -> PyResult<EnvParams> {
+    let bad = |e: &dyn std::fmt::Display| invalid(format!("env parameters: {e}"));
     let base = TrainConfig::preset(preset, Algo::Td3, Curriculum::LandAcl)
         .map_err(invalid)?
         .env;
-    let mut value = serde_json::to_value(&base).map_err(invalid)?;
-    let over: serde_json::Value =
-        serde_json::from_str(overrides).map_err(|e| invalid(format!("env parameters: {e}")))?;
-    merge(&mut value, over);
-    let params: EnvParams =
-        serde_json::from_value(value).map_err(|e| invalid(format!("env parameters: {e}")))?;
+    let mut table = toml::Table::try_from(&base).map_err(invalid)?;
+    let over: serde_json::Value = serde_json::from_str(overrides).map_err(|e| bad(&e))?;
+    train::run::merge(
+        &mut table,
+        toml::Table::try_from(over).map_err(|e| bad(&e))?,
+    );
+    let params: EnvParams = toml::Value::Table(table)
+        .try_into()
+        .map_err(|e: toml::de::Error| bad(&e.message()))?;
     params.validate().map_err(invalid)?;
     Ok(params)
-}
-
-/// `over` merged into `base`, objects recursively.
-fn merge(base: &mut serde_json::Value, over: serde_json::Value) {
-    match (base, over) {
-        (serde_json::Value::Object(b), serde_json::Value::Object(o)) => {
-            for (key, value) in o {
-                match b.get_mut(&key) {
-                    Some(slot) => merge(slot, value),
-                    None => {
-                        b.insert(key, value);
-                    }
-                }
-            }
-        }
-        (slot, value) => *slot = value,
-    }
 }
 
 /// A built-in scenario's name (a, b, basic, default, frontier) or a scenario TOML file.

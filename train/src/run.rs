@@ -343,6 +343,19 @@ pub struct TrialPolicy {
     pub chosen: Option<Validation>,
 }
 
+/// `over` merged into `base`, tables recursively: how a configuration file, the command line
+/// or the Python package's keyword arguments override a preset.
+pub fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (key, value) in over {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, value) => {
+                base.insert(key, value);
+            }
+        }
+    }
+}
+
 /// Training episode, or an episode of a capability test.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Phase {

@@ -101,18 +101,6 @@ fn override_from_cli(table: &mut toml::Table, given: toml::Value, matches: &ArgM
     }
 }
 
-/// `over` merged into `base`, tables recursively.
-fn merge(base: &mut toml::Table, over: toml::Table) {
-    for (key, value) in over {
-        match (base.get_mut(&key), value) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
-            (_, value) => {
-                base.insert(key, value);
-            }
-        }
-    }
-}
-
 fn section<'a>(table: &'a mut toml::Table, key: &str) -> &'a mut toml::Table {
     let entry = table
         .entry(key)
@@ -140,7 +128,7 @@ fn effective_config(run: &RunArgs, matches: &ArgMatches) -> Result<TrainConfig> 
                 );
             }
         }
-        merge(&mut table, file);
+        train::run::merge(&mut table, file);
     }
     let top = toml::Value::try_from(serde_json::json!({
         "episodes": run.episodes, "seed": run.seed, "trials": run.trials,
