@@ -10,6 +10,7 @@ use pyo3::types::PyBytes;
 use sitl::world::{EndReason, EpisodeEnd, Scenario};
 use train::env::{EnvParams, LandingEnv, Step};
 use train::learner::Algo;
+use train::report::serde_name;
 use train::run::{Curriculum, TrainConfig};
 use train::vec_env::VecEnv;
 
@@ -51,13 +52,6 @@ fn load_scenario(name_or_path: &str) -> PyResult<Scenario> {
     }
 }
 
-fn name<T: serde::Serialize>(value: T) -> String {
-    serde_json::to_value(value)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_string))
-        .unwrap_or_default()
-}
-
 /// What Gymnasium's step returns besides the observation: (reward, terminated, truncated,
 /// outcome, reason, landing distance). A timeout truncates; every other end terminates.
 type Transition = (f32, bool, bool, Option<String>, Option<String>, f64);
@@ -69,8 +63,8 @@ fn transition(step: &Step) -> Transition {
         step.reward,
         end.is_some() && !timeout,
         timeout,
-        end.map(|e| name(e.outcome)),
-        end.map(|e| name(e.reason)),
+        end.map(|e| serde_name(e.outcome)),
+        end.map(|e| serde_name(e.reason)),
         end.map_or(f64::NAN, |e| e.landing_distance_m),
     )
 }
@@ -229,6 +223,12 @@ impl BatchEnv {
     #[getter]
     fn n_obs(&self) -> usize {
         self.envs.env(0).n_obs()
+    }
+
+    /// The range [low, high] of each value of an observation.
+    #[getter]
+    fn bounds(&self) -> Vec<[f32; 2]> {
+        self.envs.env(0).params().layout.bounds()
     }
 
     /// Resets env `i` to an episode drawn with `seed`; its first observation.

@@ -122,11 +122,10 @@ class LandingVectorEnv(VectorEnv):
         self._envs = _native.BatchEnv(num_envs, threads, scenario, preset, overrides)
         self.num_envs = num_envs
         self.render_mode = None  # the frames of a batch are not rendered
-        probe = _native.Env(scenario, preset, overrides)
-        self.single_observation_space, self.single_action_space = _spaces(probe)
+        self.single_observation_space, self.single_action_space = _spaces(self._envs)
         self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, num_envs)
-        self._n_obs = probe.n_obs
+        self._n_obs = self._envs.n_obs
         self._obs = np.zeros((num_envs, self._n_obs), dtype=np.float32)
         self._autoreset = np.zeros(num_envs, dtype=bool)
 

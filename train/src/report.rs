@@ -31,12 +31,18 @@ pub enum ReportError {
 /// The CSV header of `metrics.csv`.
 pub const METRICS_HEADER: &str = "trial,episode,phase,task_type,v_ugv_m_s,a_ugv_m_s2,omega_ugv_rad_s,wind_max_m_s,dd_probability,draws,return,success,reason,landing_distance_m,steps,dd_loss,critic_loss,actor_loss,task_type_after,wall_s";
 
-/// One CSV row (no newline).
-pub fn metrics_row(r: &EpisodeRecord, wall_s: f64) -> String {
-    let reason = serde_json::to_value(r.reason)
+/// The name serde gives a unit variant (`EndReason::LandedOnMarker`: `landed_on_marker`); empty
+/// for anything serde does not write as a string.
+pub fn serde_name(value: impl serde::Serialize) -> String {
+    serde_json::to_value(value)
         .ok()
         .and_then(|v| v.as_str().map(str::to_string))
-        .unwrap_or_default();
+        .unwrap_or_default()
+}
+
+/// One CSV row (no newline).
+pub fn metrics_row(r: &EpisodeRecord, wall_s: f64) -> String {
+    let reason = serde_name(r.reason);
     format!(
         "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.3}",
         r.trial,

@@ -144,11 +144,6 @@ impl LinkCore {
         }
     }
 
-    /// Whether signing is on.
-    pub fn signed(&self) -> bool {
-        self.checker.is_some()
-    }
-
     /// The watchdog at `now`: an error once the autopilot has been silent longer than the
     /// timeout, or the transport failed.
     pub fn check(&self, now: Duration) -> Result<(), LinkError> {
