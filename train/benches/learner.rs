@@ -17,7 +17,7 @@ fn main() {
     for _ in 0..10_000 {
         let o: Vec<f32> = (0..n_obs).map(|_| rng.random()).collect();
         let a: Vec<f32> = (0..n_act).map(|_| rng.random_range(-1.0..1.0)).collect();
-        replay.push(&o, &a, rng.random(), &o, false);
+        replay.push(&o, &a, rng.random(), &o, 0.99);
     }
     println!(
         "{:<5} {:>8} {:>6} {:>12} {:>10}",

@@ -76,6 +76,10 @@ pub struct Schedule {
     /// Threads stepping them (the results do not depend on it; default 1).
     #[arg(long, default_value_t = 1)]
     pub env_threads: usize,
+    /// Steps n of the returns the replay buffer stores (`replay::NStep`): the discounted sum
+    /// of n rewards, then the bootstrapped value (paper: 1).
+    #[arg(long, default_value_t = 1)]
+    pub n_step: usize,
     /// Factor on every reward the learner stores (the returns in metrics.csv stay unscaled);
     /// the optimal policy is the same, the critics' targets smaller (paper: 1).
     #[arg(long, default_value_t = 1.0)]
@@ -95,6 +99,7 @@ impl Default for Schedule {
             normalize_observations: false,
             envs: 1,
             env_threads: 1,
+            n_step: 1,
             reward_scale: 1.0,
         }
     }
@@ -358,7 +363,7 @@ mod tests {
             for _ in 0..STEPS {
                 let a = learner.act(&[x], Some(&mut exploration)).unwrap()[0];
                 let (next, r) = toy_step(x, a);
-                replay.push(&[x], &[a], r, &[next], false);
+                replay.push(&[x], &[a], r, &[next], 0.99);
                 x = next;
             }
             learner.train(&replay, None, 64, 30, &mut rng).unwrap();

@@ -1,6 +1,8 @@
-//! The replay buffer B of TD3 and SAC: a fixed-capacity ring of transitions (s, a, r, s', done),
-//! the oldest overwritten first, sampled uniformly with the learner's seeded RNG into candle
-//! tensors.
+//! The replay buffer B of TD3 and SAC: a fixed-capacity ring of transitions (s, a, r, s',
+//! discount), the oldest overwritten first, sampled uniformly with the learner's seeded RNG into
+//! candle tensors. A transition's discount is the factor on the value bootstrapped from s':
+//! gamma for one step, gamma^m for the m-step transitions `NStep` folds an episode into, 0 when
+//! s' is terminal.
 //!
 //! For an asymmetric actor-critic (Pinto et al. 2018) a stored observation is the critic's: the
 //! actor's observation followed by privileged values only the simulator knows; a batch hands
@@ -9,6 +11,7 @@
 use candle_core::{Device, Tensor};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+use std::collections::VecDeque;
 
 /// A fixed-capacity ring of transitions stored flat (row-major) as f32.
 #[derive(Debug, Clone)]
@@ -23,7 +26,7 @@ pub struct ReplayBuffer {
     act: Vec<f32>,
     reward: Vec<f32>,
     next_obs: Vec<f32>,
-    done: Vec<f32>,
+    discount: Vec<f32>,
     /// Where the next transition goes.
     next: usize,
     len: usize,
@@ -31,8 +34,8 @@ pub struct ReplayBuffer {
 
 /// A sampled mini-batch: the actor's `obs` and `next_obs` [N, n_actor_obs], the critics'
 /// `critic_obs` and `next_critic_obs` [N, n_obs] (the same tensors without privileged values),
-/// `act` [N, n_act], `reward` [N, 1], `done` [N, 1] (1.0 where s' is terminal, so no bootstrap
-/// from it).
+/// `act` [N, n_act], `reward` [N, 1], `discount` [N, 1] (the factor on the value of s'; 0
+/// where s' is terminal).
 #[derive(Debug, Clone)]
 pub struct Batch {
     pub obs: Tensor,
@@ -41,7 +44,7 @@ pub struct Batch {
     pub next_critic_obs: Tensor,
     pub act: Tensor,
     pub reward: Tensor,
-    pub done: Tensor,
+    pub discount: Tensor,
 }
 
 impl ReplayBuffer {
@@ -64,7 +67,7 @@ impl ReplayBuffer {
             act: vec![0.0; capacity * n_act],
             reward: vec![0.0; capacity],
             next_obs: vec![0.0; capacity * n_obs],
-            done: vec![0.0; capacity],
+            discount: vec![0.0; capacity],
             next: 0,
             len: 0,
         }
@@ -86,12 +89,13 @@ impl ReplayBuffer {
     }
 
     /// Stores one transition, overwriting the oldest when full; `obs` and `next_obs` are the
-    /// critic's (all `n_obs` values). `done` marks a terminal s'
-    /// (success, crash): a time limit is not terminal for the value target, and the caller says so.
+    /// critic's (all `n_obs` values). `discount` is the factor on the value of s': 0 for a
+    /// terminal s' (success, crash), gamma^m after m steps otherwise (a time limit is not
+    /// terminal for the value target: the caller says so).
     ///
     /// # Panics
     /// If a slice does not have the buffer's width (a programming error, not user input).
-    pub fn push(&mut self, obs: &[f32], act: &[f32], reward: f32, next_obs: &[f32], done: bool) {
+    pub fn push(&mut self, obs: &[f32], act: &[f32], reward: f32, next_obs: &[f32], discount: f32) {
         assert_eq!(obs.len(), self.n_obs, "observation width");
         assert_eq!(next_obs.len(), self.n_obs, "next observation width");
         assert_eq!(act.len(), self.n_act, "action width");
@@ -100,7 +104,7 @@ impl ReplayBuffer {
         self.next_obs[i * self.n_obs..(i + 1) * self.n_obs].copy_from_slice(next_obs);
         self.act[i * self.n_act..(i + 1) * self.n_act].copy_from_slice(act);
         self.reward[i] = reward;
-        self.done[i] = if done { 1.0 } else { 0.0 };
+        self.discount[i] = discount;
         self.next = (i + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
     }
@@ -120,14 +124,14 @@ impl ReplayBuffer {
         let mut next_obs = Vec::with_capacity(batch_size * no);
         let mut act = Vec::with_capacity(batch_size * na);
         let mut reward = Vec::with_capacity(batch_size);
-        let mut done = Vec::with_capacity(batch_size);
+        let mut discount = Vec::with_capacity(batch_size);
         for _ in 0..batch_size {
             let i = rng.random_range(0..self.len);
             obs.extend_from_slice(&self.obs[i * no..(i + 1) * no]);
             next_obs.extend_from_slice(&self.next_obs[i * no..(i + 1) * no]);
             act.extend_from_slice(&self.act[i * na..(i + 1) * na]);
             reward.push(self.reward[i]);
-            done.push(self.done[i]);
+            discount.push(self.discount[i]);
         }
         let critic_obs = Tensor::from_vec(obs, (batch_size, no), device)?;
         let next_critic_obs = Tensor::from_vec(next_obs, (batch_size, no), device)?;
@@ -145,8 +149,70 @@ impl ReplayBuffer {
             next_critic_obs,
             act: Tensor::from_vec(act, (batch_size, na), device)?,
             reward: Tensor::from_vec(reward, (batch_size, 1), device)?,
-            done: Tensor::from_vec(done, (batch_size, 1), device)?,
+            discount: Tensor::from_vec(discount, (batch_size, 1), device)?,
         }))
+    }
+}
+
+/// Folds one episode's steps into n-step transitions (Sutton & Barto 7.1; uncorrected, as in
+/// Rainbow and D4PG): from s_t, a_t the discounted sum of the next m rewards, s_{t+m} and
+/// gamma^m, with m = n except in the episode's last n - 1 steps, which end at its last state.
+/// A success's +100 reaches the critic's target of the state n - 1 steps before it in one
+/// update instead of n - 1. With n = 1 these are the one-step transitions, bit for bit.
+#[derive(Debug, Clone)]
+pub struct NStep {
+    n: usize,
+    gamma: f32,
+    /// The episode's last steps whose transitions are not complete: (s, a, r).
+    pending: VecDeque<(Vec<f32>, Vec<f32>, f32)>,
+}
+
+impl NStep {
+    /// An accumulator of `n` (>= 1) steps discounted by `gamma`.
+    pub fn new(n: usize, gamma: f32) -> Self {
+        Self {
+            n: n.max(1),
+            gamma,
+            pending: VecDeque::with_capacity(n.max(1)),
+        }
+    }
+
+    /// Adds the step from `obs` with `act`, paid `reward`, to `next_obs`, and stores in `replay`
+    /// every transition it completes. `end` is None while the episode goes on and
+    /// `Some(terminal)` on its last step: then every pending transition is stored, ending at
+    /// `next_obs` (no bootstrap if `terminal`).
+    pub fn push(
+        &mut self,
+        replay: &mut ReplayBuffer,
+        obs: &[f32],
+        act: &[f32],
+        reward: f32,
+        next_obs: &[f32],
+        end: Option<bool>,
+    ) {
+        self.pending.push_back((obs.to_vec(), act.to_vec(), reward));
+        match end {
+            None if self.pending.len() == self.n => self.store_front(replay, next_obs, false),
+            None => {}
+            Some(terminal) => {
+                while !self.pending.is_empty() {
+                    self.store_front(replay, next_obs, terminal);
+                }
+            }
+        }
+    }
+
+    /// Stores the oldest pending step's transition to `next_obs`, over all pending rewards.
+    fn store_front(&mut self, replay: &mut ReplayBuffer, next_obs: &[f32], terminal: bool) {
+        let (mut sum, mut factor) = (0.0f32, 1.0f32);
+        for (_, _, reward) in &self.pending {
+            sum += factor * reward;
+            factor *= self.gamma;
+        }
+        let discount = if terminal { 0.0 } else { factor };
+        if let Some((obs, act, _)) = self.pending.pop_front() {
+            replay.push(&obs, &act, sum, next_obs, discount);
+        }
     }
 }
 
@@ -161,7 +227,13 @@ mod tests {
         assert!(buffer.is_empty());
         for k in 0..5 {
             let x = k as f32;
-            buffer.push(&[x, x], &[x], x, &[x + 1.0, x + 1.0], k == 4);
+            buffer.push(
+                &[x, x],
+                &[x],
+                x,
+                &[x + 1.0, x + 1.0],
+                if k == 4 { 0.0 } else { 0.99 },
+            );
         }
         assert_eq!(buffer.len(), 3);
         let dev = Device::Cpu;
@@ -172,15 +244,15 @@ mod tests {
                 .unwrap();
             let r: Vec<f32> = batch.reward.flatten_all().unwrap().to_vec1().unwrap();
             let o: Vec<Vec<f32>> = batch.obs.to_vec2().unwrap();
-            let d: Vec<f32> = batch.done.flatten_all().unwrap().to_vec1().unwrap();
+            let d: Vec<f32> = batch.discount.flatten_all().unwrap().to_vec1().unwrap();
             (r, o, d)
         };
         let (r, o, d) = draw(7);
         // Only the last three transitions (2, 3, 4) survive; each row stays consistent.
         assert!(r.iter().all(|&x| (2.0..=4.0).contains(&x)));
-        for ((&x, row), &done) in r.iter().zip(&o).zip(&d) {
+        for ((&x, row), &discount) in r.iter().zip(&o).zip(&d) {
             assert_eq!(row, &vec![x, x]);
-            assert_eq!(done, if x == 4.0 { 1.0 } else { 0.0 });
+            assert_eq!(discount, if x == 4.0 { 0.0 } else { 0.99 });
         }
         for x in [2.0, 3.0, 4.0] {
             assert!(r.contains(&x), "uniform draw should hit {x}");
@@ -199,7 +271,7 @@ mod tests {
                 &[x],
                 x,
                 &[x + 1.0, x + 1.5, -x - 1.0],
-                false,
+                0.99,
             );
         }
         let batch = buffer
@@ -215,5 +287,83 @@ mod tests {
             assert_eq!(c, &vec![*x, x + 0.5, -x]);
             assert_eq!(n, &vec![x + 1.0, x + 1.5]);
         }
+    }
+
+    /// Every stored transition by its observation's first value: (reward, next obs' first
+    /// value, discount).
+    fn stored(buffer: &ReplayBuffer) -> Vec<(f32, f32, f32, f32)> {
+        let batch = buffer
+            .sample(512, &mut ChaCha8Rng::seed_from_u64(1), &Device::Cpu)
+            .unwrap()
+            .unwrap();
+        let column = |t: &Tensor| -> Vec<f32> {
+            t.narrow(1, 0, 1)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        let (o, n) = (column(&batch.obs), column(&batch.next_obs));
+        let r = column(&batch.reward);
+        let d = column(&batch.discount);
+        let mut rows: Vec<_> = (0..o.len()).map(|i| (o[i], r[i], n[i], d[i])).collect();
+        rows.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        rows.dedup();
+        rows
+    }
+
+    /// An episode of `rewards.len()` steps from state 0 to state k (state k + 1 after step k).
+    fn episode(n: usize, rewards: &[f32], terminal: bool) -> ReplayBuffer {
+        let mut buffer = ReplayBuffer::new(64, 1, 1);
+        let mut nstep = NStep::new(n, 0.5);
+        for (k, &reward) in rewards.iter().enumerate() {
+            let last = k + 1 == rewards.len();
+            let (s, next) = (k as f32, k as f32 + 1.0);
+            nstep.push(
+                &mut buffer,
+                &[s],
+                &[0.0],
+                reward,
+                &[next],
+                last.then_some(terminal),
+            );
+        }
+        buffer
+    }
+
+    #[test]
+    fn n_step_transitions_sum_the_discounted_rewards_and_bootstrap_after_them() {
+        // Three steps per transition, gamma 0.5: from state 0, 1 + 0.5 * 2 + 0.25 * 4 = 3 to
+        // state 3 with discount 0.125; the last two steps end at the last state (5), and a
+        // terminal end bootstraps nothing.
+        let rewards = [1.0, 2.0, 4.0, 8.0, 16.0];
+        assert_eq!(
+            stored(&episode(3, &rewards, true)),
+            vec![
+                (0.0, 3.0, 3.0, 0.125),
+                (1.0, 6.0, 4.0, 0.125),
+                (2.0, 12.0, 5.0, 0.0),
+                (3.0, 16.0, 5.0, 0.0),
+                (4.0, 16.0, 5.0, 0.0),
+            ]
+        );
+        // A time limit is no terminal state: the short transitions bootstrap, gamma^m.
+        let timed_out = stored(&episode(3, &rewards, false));
+        let discounts: Vec<f32> = timed_out.iter().map(|row| row.3).collect();
+        assert_eq!(discounts, vec![0.125, 0.125, 0.125, 0.25, 0.5]);
+    }
+
+    #[test]
+    fn one_step_transitions_are_the_steps_themselves() {
+        let rewards = [1.0, -2.0, 3.0];
+        assert_eq!(
+            stored(&episode(1, &rewards, true)),
+            vec![
+                (0.0, 1.0, 1.0, 0.5),
+                (1.0, -2.0, 2.0, 0.5),
+                (2.0, 3.0, 3.0, 0.0)
+            ]
+        );
     }
 }

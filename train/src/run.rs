@@ -23,7 +23,7 @@ use crate::evaluate::{PidPilot, Pilot};
 use crate::land_acl::{LandAcl, LandAclConfig, Proposal, Task, TaskType};
 use crate::learner::{Algo, Learner, Schedule};
 use crate::nets::ExportLayerError;
-use crate::replay::ReplayBuffer;
+use crate::replay::{NStep, ReplayBuffer};
 use crate::sac::SacConfig;
 use crate::select::{Selection, Selector, Validation};
 use crate::td3::{Exploration, Td3Config};
@@ -270,6 +270,14 @@ impl TrainConfig {
         }
     }
 
+    /// The chosen algorithm's discount factor.
+    pub fn gamma(&self) -> f64 {
+        match self.algo {
+            Algo::Td3 => self.td3.gamma,
+            Algo::Sac => self.sac.gamma,
+        }
+    }
+
     /// Checks what the types cannot.
     pub fn validate(&self) -> Result<(), RunError> {
         let bad = |m: &str| Err(RunError::Invalid(m.to_string()));
@@ -284,6 +292,9 @@ impl TrainConfig {
         }
         if self.schedule.envs == 0 || self.schedule.env_threads == 0 {
             return bad("envs and env_threads must be > 0");
+        }
+        if self.schedule.n_step == 0 {
+            return bad("n_step must be > 0");
         }
         let scale = self.schedule.reward_scale;
         if !(scale.is_finite() && scale > 0.0) {
@@ -434,8 +445,8 @@ struct Stored {
     next_critic_obs: Vec<f32>,
     /// The step's reward, scaled by `reward_scale`.
     reward: f32,
-    /// Whether the step ended in a terminal state.
-    terminal: bool,
+    /// The one-step transition's discount: gamma, 0 if the step ended in a terminal state.
+    discount: f32,
 }
 
 /// ChaCha stream ids of a trial's random consumers.
@@ -463,6 +474,8 @@ pub struct Trial {
     slots: Vec<Option<Slot>>,
     learner: Learner,
     replay: ReplayBuffer,
+    /// Each env's episode so far, folded into the replay's n-step transitions.
+    returns: Vec<NStep>,
     acl: Option<LandAcl>,
     replay_rng: ChaCha8Rng,
     task_rng: ChaCha8Rng,
@@ -530,6 +543,9 @@ impl Trial {
             slots: (0..envs.len()).map(|_| None).collect(),
             pids: (0..envs.len())
                 .map(|_| PidPilot::new(PidParams::default(), &config.env))
+                .collect(),
+            returns: (0..envs.len())
+                .map(|_| NStep::new(schedule.n_step, config.gamma() as f32))
                 .collect(),
             envs,
             learner,
@@ -600,26 +616,32 @@ impl Trial {
         critic_obs
     }
 
-    /// Stores env `i`'s `step`, flown with `action` from `critic_obs`, in the replay buffer and
-    /// adds its next observation to the normalisation's statistics; the transition's rest as
-    /// stored.
+    /// Adds env `i`'s `step`, flown with `action` from `critic_obs`, to its episode's n-step
+    /// returns (which store the transitions it completes in the replay buffer) and its next
+    /// observation to the normalisation's statistics; the one-step transition's rest.
     fn store(&mut self, i: usize, critic_obs: &[f32], action: &[f32; 3], step: &Step) -> Stored {
         let next_critic_obs = self.critic_obs(i, &step.obs);
         self.learner.observe(&next_critic_obs);
-        let stored = Stored {
-            reward: step.reward * self.config.schedule.reward_scale,
-            // A timeout is no terminal state: the value target still bootstraps from it.
-            terminal: step.end.is_some_and(|e| e.reason != EndReason::Timeout),
-            next_critic_obs,
-        };
-        self.replay.push(
+        // A timeout is no terminal state: the value target still bootstraps from it.
+        let terminal = step.end.is_some_and(|e| e.reason != EndReason::Timeout);
+        let reward = step.reward * self.config.schedule.reward_scale;
+        self.returns[i].push(
+            &mut self.replay,
             critic_obs,
             action,
-            stored.reward,
-            &stored.next_critic_obs,
-            stored.terminal,
+            reward,
+            &next_critic_obs,
+            step.end.is_some().then_some(terminal),
         );
-        stored
+        Stored {
+            reward,
+            discount: if terminal {
+                0.0
+            } else {
+                self.config.gamma() as f32
+            },
+            next_critic_obs,
+        }
     }
 
     /// Starts an episode of the proposed task in env `i`.
@@ -750,7 +772,7 @@ impl Trial {
                         &label,
                         stored.reward,
                         &stored.next_critic_obs,
-                        stored.terminal,
+                        stored.discount,
                     );
                 }
                 slot.episode_return += step.reward;
@@ -880,7 +902,7 @@ impl Trial {
                     action,
                     stored.reward,
                     stored.next_critic_obs.clone(),
-                    stored.terminal,
+                    stored.discount,
                 ));
                 episode_return += step.reward;
                 steps += 1;
@@ -891,8 +913,8 @@ impl Trial {
             let end =
                 end.ok_or_else(|| RunError::Invalid("episode ended without an end".into()))?;
             if end.outcome == Outcome::Success {
-                for (obs, action, reward, next_obs, terminal) in &flown {
-                    self.demos.push(obs, action, *reward, next_obs, *terminal);
+                for (obs, action, reward, next_obs, discount) in &flown {
+                    self.demos.push(obs, action, *reward, next_obs, *discount);
                 }
             }
             records.push(EpisodeRecord {

@@ -4,7 +4,8 @@
 //! alpha driven towards the target entropy -|A|.
 //!
 //! One `update` on a mini-batch:
-//! - critics: y = r + gamma (1 - done) (min_i Q'_i(s', a') - alpha log pi(a'|s')), a' ~ pi(.|s');
+//! - critics: y = r + d (min_i Q'_i(s', a') - alpha log pi(a'|s')), a' ~ pi(.|s'), d the
+//!   transition's discount (gamma; gamma^n for n-step returns; 0 at a terminal s': `replay`);
 //!   both minimise the mean of (y - Q_i(s, a))^2;
 //! - every `policy_frequency` updates, `policy_frequency` times: the actor minimises
 //!   alpha log pi(a|s) - min_i Q_i(s, a) with a ~ pi(.|s) reparameterised, and alpha minimises
@@ -43,7 +44,7 @@ pub struct SacConfig {
     /// Initial temperature alpha (cleanrl starts log alpha at 0: alpha = 1).
     #[arg(long, default_value_t = 1.0)]
     pub initial_alpha: f64,
-    /// Discount factor gamma (paper 4: 0.99).
+    /// Discount factor gamma (paper 4: 0.99), put into the transitions as they are stored.
     #[arg(long, default_value_t = 0.99)]
     pub gamma: f64,
     /// Soft target update rate tau (paper 4: 0.005).
@@ -224,7 +225,7 @@ impl Sac {
     /// One SAC update on `batch`.
     pub fn update(&mut self, batch: &Batch) -> candle_core::Result<SacLosses> {
         let alpha = self.alpha()? as f64;
-        let (gamma, tau) = (self.config.gamma, self.config.tau);
+        let tau = self.config.tau;
         let (next_act, next_log_prob) = self.sample(&batch.next_obs)?;
         let q_next = q(&self.critic1_target, &batch.next_critic_obs, &next_act)?.minimum(&q(
             &self.critic2_target,
@@ -232,7 +233,7 @@ impl Sac {
             &next_act,
         )?)?;
         let soft_v = (q_next - (next_log_prob * alpha)?)?;
-        let y = (&batch.reward + ((soft_v * (1.0 - &batch.done)?)? * gamma)?)?.detach();
+        let y = (&batch.reward + (soft_v * &batch.discount)?)?.detach();
         let q1 = q(&self.critic1, &batch.critic_obs, &batch.act)?;
         let q2 = q(&self.critic2, &batch.critic_obs, &batch.act)?;
         let critic_loss = ((&q1 - &y)?.sqr()?.mean_all()? + (&q2 - &y)?.sqr()?.mean_all()?)?;

@@ -3,8 +3,9 @@
 //! twin critics Q_theta1, Q_theta2 and a target copy of each network.
 //!
 //! One `update` on a mini-batch:
-//! - eq. 1: y = r + gamma (1 - done) min_i Q'_i(s', clip(pi'(s') + clip(eps, -c, c), -1, 1)),
-//!   eps ~ N(0, policy_noise^2) (target policy smoothing);
+//! - eq. 1: y = r + d min_i Q'_i(s', clip(pi'(s') + clip(eps, -c, c), -1, 1)),
+//!   eps ~ N(0, policy_noise^2) (target policy smoothing), d the transition's discount (gamma;
+//!   gamma^n for n-step returns; 0 at a terminal s': `replay`);
 //! - eq. 2: both critics minimise the mean of (y - Q_i(s, a))^2;
 //! - eq. 3, every `policy_delay` updates: the actor ascends Q_1(s, pi(s)) (minimises its negative
 //!   mean), then eq. 4 moves every target towards its network by `tau`.
@@ -40,7 +41,7 @@ pub struct Td3Config {
     /// Critic learning rate, Adam (paper 4: 1e-3).
     #[arg(long, default_value_t = 1e-3)]
     pub critic_lr: f64,
-    /// Discount factor gamma (paper 4: 0.99).
+    /// Discount factor gamma (paper 4: 0.99), put into the transitions as they are stored.
     #[arg(long, default_value_t = 0.99)]
     pub gamma: f64,
     /// Soft target update rate tau, eq. 4 (paper 4: 0.005).
@@ -234,8 +235,7 @@ impl Td3 {
             (self.actor_target.forward(&batch.next_obs)?.tanh()? + eps)?.clamp(-1f32, 1f32)?;
         let q1_next = q(&self.critic1_target, &batch.next_critic_obs, &next_act)?;
         let q2_next = q(&self.critic2_target, &batch.next_critic_obs, &next_act)?;
-        let not_done = (1.0 - &batch.done)?;
-        let y = (&batch.reward + ((q1_next.minimum(&q2_next)? * not_done)? * c.gamma)?)?.detach();
+        let y = (&batch.reward + (q1_next.minimum(&q2_next)? * &batch.discount)?)?.detach();
         // Eq. 2: both critics regress onto y.
         let q1 = q(&self.critic1, &batch.critic_obs, &batch.act)?;
         let q2 = q(&self.critic2, &batch.critic_obs, &batch.act)?;
@@ -315,7 +315,7 @@ mod tests {
                 rng.random_range(-1.0f32..1.0),
                 rng.random_range(-1.0f32..1.0),
             ];
-            buffer.push(&obs, &demonstrated(&obs), -1.0, &next, false);
+            buffer.push(&obs, &demonstrated(&obs), -1.0, &next, 0.99);
         }
         buffer
     }
@@ -447,7 +447,7 @@ mod tests {
             let mut rng = ChaCha8Rng::seed_from_u64(3);
             for _ in 0..500 {
                 let a: f32 = rng.random_range(-1.0..1.0);
-                replay.push(&[0.5], &[a], a, &[0.5], true);
+                replay.push(&[0.5], &[a], a, &[0.5], 0.0);
             }
             for _ in 0..600 {
                 let batch = replay.sample(64, &mut rng, &Device::Cpu).unwrap().unwrap();
