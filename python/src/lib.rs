@@ -40,16 +40,7 @@ fn env_params(preset: &str, overrides: &str) -> PyResult<EnvParams> {
 
 /// A built-in scenario's name (a, b, basic, default, frontier) or a scenario TOML file.
 fn load_scenario(name_or_path: &str) -> PyResult<Scenario> {
-    if Scenario::NAMES.contains(&name_or_path) {
-        Scenario::by_name(name_or_path).map_err(invalid)
-    } else {
-        Scenario::load(std::path::Path::new(name_or_path)).map_err(|e| {
-            invalid(format!(
-                "scenario `{name_or_path}` is no built-in one ({}) and no scenario file: {e}",
-                Scenario::NAMES.join(", ")
-            ))
-        })
-    }
+    Scenario::named_or_file(name_or_path).map_err(invalid)
 }
 
 /// What Gymnasium's step returns besides the observation: (reward, terminated, truncated,

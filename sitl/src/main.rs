@@ -1,7 +1,7 @@
 //! `sitl`: the PX4 SITL stand-in with the UGV. See `sitl --help`.
 
 use std::net::{SocketAddr, ToSocketAddrs};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
@@ -207,12 +207,7 @@ fn config(cli: Cli) -> anyhow::Result<Config> {
     ] {
         anyhow::ensure!(v.is_finite() && v >= 0.0, "{name} must be >= 0, not {v}");
     }
-    let path = Path::new(&cli.scenario);
-    let scenario = if path.is_file() {
-        Scenario::load(path).with_context(|| format!("--scenario {}", path.display()))?
-    } else {
-        Scenario::by_name(&cli.scenario).context("--scenario")?
-    };
+    let scenario = Scenario::named_or_file(&cli.scenario).context("--scenario")?;
     let mut params = Params::default();
     for assignment in &cli.params {
         params

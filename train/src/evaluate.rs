@@ -18,6 +18,7 @@ use sitl::world::{EndReason, EpisodeEnd, Outcome, Scenario};
 
 use crate::baseline::{PidController, PidParams};
 use crate::env::{EnvError, EnvParams, LandingEnv};
+use crate::report::serde_name;
 
 /// Why an evaluation failed.
 #[derive(Debug, thiserror::Error)]
@@ -275,6 +276,8 @@ pub struct Summary {
     pub velocity_error_m_s: Xyz,
     /// Over the successful trials, from the UGV's start.
     pub mean_time_to_land_s: Option<f64>,
+    /// How the other trials ended: the end reason's name and its count, most frequent first.
+    pub failures: Vec<(String, usize)>,
 }
 
 fn finite(x: f64) -> Option<f64> {
@@ -315,6 +318,15 @@ impl Summary {
             .filter(|t| t.success())
             .map(Trial::duration_s)
             .collect();
+        let mut failures = Vec::<(String, usize)>::new();
+        for trial in trials.iter().filter(|t| !t.success()) {
+            let reason = serde_name(trial.end.reason);
+            match failures.iter_mut().find(|(r, _)| *r == reason) {
+                Some((_, count)) => *count += 1,
+                None => failures.push((reason, 1)),
+            }
+        }
+        failures.sort_by(|a, b| b.1.cmp(&a.1).then_with(|| a.0.cmp(&b.0)));
         Summary {
             scenario: scenario.to_string(),
             trials: trials.len(),
@@ -327,7 +339,45 @@ impl Summary {
             distance_error_m: xyz(&Trial::distance_error_m),
             velocity_error_m_s: xyz(&Trial::velocity_error_m_s),
             mean_time_to_land_s: mean(&times),
+            failures,
         }
+    }
+
+    /// The failures as `reason count, ...` (`-` without any).
+    fn failures_text(&self) -> String {
+        if self.failures.is_empty() {
+            return "-".to_string();
+        }
+        let parts: Vec<String> = self
+            .failures
+            .iter()
+            .map(|(reason, count)| format!("{reason} {count}"))
+            .collect();
+        parts.join(", ")
+    }
+
+    /// One Markdown table of a suite's scenarios: success, landing distance, time to land and
+    /// the failures' reasons per scenario.
+    pub fn suite_table(pilot: &str, summaries: &[Summary]) -> String {
+        let f = |x: Option<f64>| x.map_or("-".to_string(), |x| format!("{x:.3}"));
+        let mut out = format!("Suite - {pilot}\n\n");
+        out.push_str(
+            "| scenario | trials | success | landing distance m, mean (sigma) | time to land s | failures |\n\
+             |---|---|---|---|---|---|\n",
+        );
+        for s in summaries {
+            out.push_str(&format!(
+                "| {} | {} | {:.1} % | {} ({}) | {} | {} |\n",
+                s.scenario,
+                s.trials,
+                100.0 * s.success_rate,
+                f(s.landing_distance_m.mean),
+                f(s.landing_distance_m.std),
+                f(s.mean_time_to_land_s),
+                s.failures_text()
+            ));
+        }
+        out
     }
 
     /// Tables 3 and 4 as text.
@@ -370,6 +420,7 @@ impl Summary {
             "mean time to land (s) {}\n",
             f(self.mean_time_to_land_s)
         ));
+        out.push_str(&format!("failures              {}\n", self.failures_text()));
         out
     }
 }
@@ -456,6 +507,7 @@ mod tests {
             "distance_error_m",
             "velocity_error_m_s",
             "mean_time_to_land_s",
+            "failures",
         ] {
             assert!(json.get(key).is_some(), "{key}: {json}");
         }
@@ -464,12 +516,16 @@ mod tests {
 
     #[test]
     fn a_summary_of_constructed_trials_has_the_right_statistics() {
-        let trial = |outcome, landing_distance_m, errors: [f64; 2]| Trial {
+        let trial = |reason, landing_distance_m, errors: [f64; 2]| Trial {
             index: 0,
             seed: 0,
             end: EpisodeEnd {
-                outcome,
-                reason: EndReason::LandedOnMarker,
+                outcome: if reason == EndReason::LandedOnMarker {
+                    Outcome::Success
+                } else {
+                    Outcome::Failure
+                },
+                reason,
                 landing_distance_m,
                 t_s: 12.0,
             },
@@ -487,17 +543,35 @@ mod tests {
             landing_offset_fr_m: None,
         };
         let trials = [
-            trial(Outcome::Success, 0.2, [1.0, 3.0]),
-            trial(Outcome::Failure, 0.6, [2.0, 2.0]),
-            trial(Outcome::Failure, f64::NAN, [0.0, 0.0]),
+            trial(EndReason::LandedOnMarker, 0.2, [1.0, 3.0]),
+            trial(EndReason::LandedOnGround, 0.6, [2.0, 2.0]),
+            trial(EndReason::Timeout, f64::NAN, [0.0, 0.0]),
+            trial(EndReason::Timeout, f64::NAN, [0.0, 0.0]),
         ];
         let s = Summary::of("a", &trials);
-        assert_eq!((s.successes, s.success_rate), (1, 1.0 / 3.0));
+        assert_eq!((s.successes, s.success_rate), (1, 0.25));
         assert_eq!(s.landing_distance_m.mean, Some(0.4));
         assert!((s.landing_distance_m.std.expect("two") - 0.2).abs() < 1e-12);
-        assert_eq!(s.distance_error_m.x, Some(4.0 / 3.0));
-        assert!((s.distance_error_m.total.expect("some") - 4.0 / 3.0 * 2f64.sqrt()).abs() < 1e-12);
+        assert_eq!(s.distance_error_m.x, Some(1.0));
+        assert!((s.distance_error_m.total.expect("some") - 2f64.sqrt()).abs() < 1e-12);
         assert_eq!(s.velocity_error_m_s.x, Some(0.0));
         assert_eq!(s.mean_time_to_land_s, Some(1.0));
+        assert_eq!(
+            s.failures,
+            [
+                ("timeout".to_string(), 2),
+                ("landed_on_ground".to_string(), 1)
+            ]
+        );
+        assert!(s
+            .tables("PID")
+            .contains("failures              timeout 2, landed_on_ground 1"));
+        let table = Summary::suite_table("PID", &[s]);
+        assert!(
+            table.contains(
+                "| a | 4 | 25.0 % | 0.400 (0.200) | 1.000 | timeout 2, landed_on_ground 1 |"
+            ),
+            "{table}"
+        );
     }
 }

@@ -111,6 +111,9 @@ fn presets_and_config_checks() {
         bad.td3.pre_tanh_penalty = penalty;
         assert!(bad.validate().is_err(), "pre_tanh_penalty {penalty}");
     }
+    let mut bad = fast.clone();
+    bad.schedule.n_step = 0;
+    assert!(bad.validate().is_err(), "n_step 0");
     let text = toml::to_string(&fast).unwrap();
     let back: TrainConfig = toml::from_str(&text).unwrap();
     assert_eq!(back, fast);
@@ -202,6 +205,8 @@ fn a_from_scratch_run_of_two_envs_repeats_bit_for_bit_on_any_number_of_threads()
     assert_eq!(config.demos, Demos::default());
     config.schedule.envs = 2;
     config.schedule.normalize_observations = true;
+    // 3-step returns, folded per env while the two envs' episodes interleave.
+    config.schedule.n_step = 3;
     config.episodes = 3;
     config.schedule.batch_size = 16;
     config.schedule.random_steps = 10;

@@ -113,7 +113,7 @@ pub struct Scenario {
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
     /// Not one of the built-in names.
-    #[error("unknown scenario `{0}` (built-in: a, b, basic, default, frontier)")]
+    #[error("unknown scenario `{0}`: no file there, and no built-in one (a, b, basic, default, frontier)")]
     UnknownName(String),
     /// The file could not be read.
     #[error("cannot read scenario file {path}: {source}")]
@@ -139,13 +139,14 @@ pub enum ScenarioError {
         /// What is wrong.
         problem: String,
     },
-    /// A problem in a scenario file.
-    #[error("{}: {source}", path.display())]
+    /// A problem in a scenario file (its message includes the problem's, so the problem is
+    /// no `source` that an error chain would print twice).
+    #[error("{}: {problem}", path.display())]
     InFile {
         /// The file.
         path: PathBuf,
         /// The problem.
-        source: Box<ScenarioError>,
+        problem: Box<ScenarioError>,
     },
 }
 
@@ -265,6 +266,19 @@ impl Scenario {
         }
     }
 
+    /// A built-in scenario by name, else the scenario file at that path (what `--scenario`
+    /// takes in sitl and evaluate, and the Python env's `scenario`).
+    pub fn named_or_file(name_or_path: &str) -> Result<Self, ScenarioError> {
+        if Self::NAMES.contains(&name_or_path) {
+            return Self::by_name(name_or_path);
+        }
+        let path = Path::new(name_or_path);
+        if !path.exists() {
+            return Err(ScenarioError::UnknownName(name_or_path.to_string()));
+        }
+        Self::load(path)
+    }
+
     /// A scenario from TOML text with every field present, validated.
     pub fn from_toml_str(text: &str) -> Result<Self, ScenarioError> {
         let scenario: Self = toml::from_str(text).map_err(|error| ScenarioError::Toml {
@@ -283,9 +297,9 @@ impl Scenario {
             path: path.to_path_buf(),
             source,
         })?;
-        Self::from_toml_str(&text).map_err(|source| ScenarioError::InFile {
+        Self::from_toml_str(&text).map_err(|problem| ScenarioError::InFile {
             path: path.to_path_buf(),
-            source: Box::new(source),
+            problem: Box::new(problem),
         })
     }
 

@@ -1,7 +1,9 @@
-//! `evaluate`: flies seeded trials of scenario a or b in the in-process simulator with an
-//! exported ONNX policy (through the companion's policy runtime, tract) or the PID baseline,
-//! and prints the paper's Tables 3 and 4 (or one JSON object with `--json`); with `--out DIR`
-//! also the landing scatter, the mean trajectory, the error curves and `trials.csv`.
+//! `evaluate`: flies seeded trials of a scenario (a, b, any built-in one or a scenario file) in
+//! the in-process simulator with an exported ONNX policy (through the companion's policy
+//! runtime, tract) or the PID baseline, and prints the paper's Tables 3 and 4 (or one JSON
+//! object with `--json`); with `--out DIR` also the landing scatter, the mean trajectory, the
+//! error curves and `trials.csv`. `--suite DIR` flies every scenario file of a folder and prints
+//! one table.
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -39,10 +41,15 @@ struct Cli {
     /// A built-in controller instead of a policy.
     #[arg(long, value_enum)]
     controller: Option<Controller>,
-    /// The test scenario (paper 4.2): `a` (straight, 0.6 m/s) or `b` (curve, speed changes,
-    /// wind).
-    #[arg(long, default_value = "a")]
+    /// The scenario: the test scenarios of paper 4.2, `a` (straight, 0.6 m/s) and `b` (curve,
+    /// speed changes, wind), the curriculum's `basic`, `default`, `frontier`, or a scenario
+    /// TOML file as sitl takes.
+    #[arg(long, default_value = "a", conflicts_with = "suite")]
     scenario: String,
+    /// Fly every `*.toml` scenario file of this folder (in name order) and print one table;
+    /// with `--out`, each scenario's outputs go to OUT/NAME/.
+    #[arg(long)]
+    suite: Option<PathBuf>,
     /// Number of trials; trial i uses seed S + i.
     #[arg(long, default_value_t = 100)]
     trials: usize,
@@ -60,12 +67,32 @@ struct Cli {
     out: Option<PathBuf>,
 }
 
-fn scenario(name: &str) -> anyhow::Result<Scenario> {
-    match name {
-        "a" => Ok(Scenario::a()),
-        "b" => Ok(Scenario::b()),
-        other => bail!("unknown scenario `{other}` (evaluate flies the test scenarios a and b)"),
+/// The suite's scenario files, in name order, each with its name (the file's stem).
+fn suite(dir: &Path) -> anyhow::Result<Vec<(String, Scenario)>> {
+    let entries = std::fs::read_dir(dir)
+        .with_context(|| format!("--suite {}: cannot read the folder", dir.display()))?;
+    let mut paths = Vec::new();
+    for entry in entries {
+        let path = entry
+            .with_context(|| format!("--suite {}", dir.display()))?
+            .path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            paths.push(path);
+        }
     }
+    paths.sort();
+    if paths.is_empty() {
+        bail!("--suite {}: no *.toml scenario file in it", dir.display());
+    }
+    paths
+        .into_iter()
+        .map(|path| {
+            let name = path
+                .file_stem()
+                .map_or_else(String::new, |s| s.to_string_lossy().into_owned());
+            Ok((name, Scenario::load(&path).context("--suite")?))
+        })
+        .collect()
 }
 
 /// Creates `dir` and checks a file can be written in it, before any trial flies.
@@ -102,65 +129,120 @@ fn write_outputs(dir: &Path, trials: &[Trial], success_radius_m: f64) -> anyhow:
     Ok(())
 }
 
+/// Who flies the trials: the PID baseline or a policy file (checked and its contract read).
+enum Flyer {
+    Pid,
+    Policy { path: PathBuf, env: EnvParams },
+}
+
+impl Flyer {
+    fn of(cli: &Cli) -> anyhow::Result<Self> {
+        match (&cli.policy, cli.controller) {
+            (_, Some(Controller::Pid)) => Ok(Flyer::Pid),
+            (Some(path), None) => {
+                // Loaded once here to check it and read its contract; each thread loads its
+                // own. PolicyError's one line already names the file and the cause.
+                let policy = Policy::load(path).map_err(|e| anyhow::anyhow!("{e}"))?;
+                let env = EnvParams::from_contract(policy.contract())
+                    .with_context(|| format!("{}: contract", path.display()))?;
+                Ok(Flyer::Policy {
+                    path: path.clone(),
+                    env,
+                })
+            }
+            (None, None) => bail!("give --policy FILE.onnx or --controller pid"),
+        }
+    }
+
+    fn name(&self) -> String {
+        match self {
+            Flyer::Pid => "PID baseline".to_string(),
+            Flyer::Policy { path, .. } => format!("policy {}", path.display()),
+        }
+    }
+
+    /// The trials of `scenario`, with a tick per finished trial.
+    fn fly(
+        &self,
+        cli: &Cli,
+        scenario: &Scenario,
+        tick: &(dyn Fn() + Sync),
+    ) -> anyhow::Result<Vec<Trial>> {
+        let trials = match self {
+            Flyer::Pid => {
+                let env = EnvParams::default();
+                let pid = PidParams::default();
+                let make = || Ok(PidPilot::new(pid.clone(), &env));
+                run_trials(
+                    &env,
+                    scenario,
+                    cli.trials,
+                    cli.seed,
+                    cli.threads,
+                    &make,
+                    tick,
+                )?
+            }
+            Flyer::Policy { path, env } => {
+                let make = || {
+                    Policy::load(path)
+                        .map(PolicyPilot)
+                        .map_err(|e| e.to_string())
+                };
+                run_trials(
+                    env,
+                    scenario,
+                    cli.trials,
+                    cli.seed,
+                    cli.threads,
+                    &make,
+                    tick,
+                )?
+            }
+        };
+        Ok(trials)
+    }
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let scenario = scenario(&cli.scenario)?;
+    let scenarios = match &cli.suite {
+        Some(dir) => suite(dir)?,
+        None => vec![(
+            cli.scenario.clone(),
+            Scenario::named_or_file(&cli.scenario).context("--scenario")?,
+        )],
+    };
     if cli.trials == 0 {
         bail!("--trials must be at least 1");
     }
-    if let Some(dir) = &cli.out {
-        prepare_out(dir)?;
-    }
-    let bar = progress_bar(cli.trials, cli.json);
-    let tick = || bar.inc(1);
-    let (pilot_name, trials) = match (&cli.policy, cli.controller) {
-        (_, Some(Controller::Pid)) => {
-            let env = EnvParams::default();
-            let pid = PidParams::default();
-            let make = || Ok(PidPilot::new(pid.clone(), &env));
-            let trials = run_trials(
-                &env,
-                &scenario,
-                cli.trials,
-                cli.seed,
-                cli.threads,
-                &make,
-                &tick,
-            )?;
-            ("PID baseline".to_string(), trials)
-        }
-        (Some(path), None) => {
-            // Loaded once here to check it and read its contract; each thread loads its own.
-            // PolicyError's one line already names the file and the cause.
-            let policy = Policy::load(path).map_err(|e| anyhow::anyhow!("{e}"))?;
-            let env = EnvParams::from_contract(policy.contract())
-                .with_context(|| format!("{}: contract", path.display()))?;
-            let make = || {
-                Policy::load(path)
-                    .map(PolicyPilot)
-                    .map_err(|e| e.to_string())
-            };
-            let trials = run_trials(
-                &env,
-                &scenario,
-                cli.trials,
-                cli.seed,
-                cli.threads,
-                &make,
-                &tick,
-            )?;
-            (format!("policy {}", path.display()), trials)
-        }
-        (None, None) => bail!("give --policy FILE.onnx or --controller pid"),
+    let flyer = Flyer::of(&cli)?;
+    let out_dir = |name: &str| {
+        cli.out.as_ref().map(|dir| match cli.suite {
+            Some(_) => dir.join(name),
+            None => dir.clone(),
+        })
     };
-    bar.finish_and_clear();
-    let summary = Summary::of(&cli.scenario, &trials);
-    if cli.json {
-        println!("{}", serde_json::to_string(&summary)?);
-    } else {
-        print!("{}", summary.tables(&pilot_name));
+    for (name, _) in &scenarios {
+        if let Some(dir) = out_dir(name) {
+            prepare_out(&dir)?;
+        }
     }
-    if let Some(dir) = &cli.out {
-        write_outputs(dir, &trials, scenario.success_radius_m)?;
+    let bar = progress_bar(cli.trials * scenarios.len(), cli.json);
+    let tick = || bar.inc(1);
+    let mut summaries = Vec::with_capacity(scenarios.len());
+    for (name, scenario) in &scenarios {
+        let trials = flyer.fly(&cli, scenario, &tick)?;
+        if let Some(dir) = out_dir(name) {
+            write_outputs(&dir, &trials, scenario.success_radius_m)?;
+        }
+        summaries.push(Summary::of(name, &trials));
+    }
+    bar.finish_and_clear();
+    match (cli.suite.is_some(), cli.json) {
+        (false, true) => println!("{}", serde_json::to_string(&summaries[0])?),
+        (false, false) => print!("{}", summaries[0].tables(&flyer.name())),
+        (true, true) => println!("{}", serde_json::to_string(&summaries)?),
+        (true, false) => print!("{}", Summary::suite_table(&flyer.name(), &summaries)),
     }
     Ok(())
 }
