@@ -79,19 +79,22 @@ pub fn landing_scatter(
             .map(|&(x, y, _)| x.abs().max(y.abs()))
             .fold(success_radius_m * 1.25, f64::max)
             .min(5.0);
-        let mut chart = ChartBuilder::on(root)
-            .caption(
-                format!(
-                    "Landing points relative to the marker ({} touchdowns)",
-                    points.len()
-                ),
-                ("sans-serif", 22),
-            )
-            .margin(15)
-            .x_label_area_size(45)
-            .y_label_area_size(55)
-            .build_cartesian_2d(-reach..reach, -reach..reach)
-            .map_err(e2s)?;
+        // Equal axes: the x range follows the plotting area's aspect, so the circle is round.
+        let caption = format!(
+            "Landing points relative to the marker ({} touchdowns)",
+            points.len()
+        );
+        let build = |x_reach: f64| {
+            ChartBuilder::on(root)
+                .caption(&caption, ("sans-serif", 22))
+                .margin(15)
+                .x_label_area_size(45)
+                .y_label_area_size(55)
+                .build_cartesian_2d(-x_reach..x_reach, -reach..reach)
+                .map_err(e2s)
+        };
+        let (width_px, height_px) = build(reach)?.plotting_area().dim_in_pixel();
+        let mut chart = build(reach * width_px as f64 / height_px as f64)?;
         chart
             .configure_mesh()
             .x_desc("right of the marker (m)")
