@@ -7,16 +7,18 @@ the same environment (observation `lvs9_alt_vel`, reward, 30 s episodes, Frontie
 hyperparameters where SB3 has them (learning rate 3e-4, 64x64 networks, batch 128, replay
 200,000, 2,000 random warm-up steps, gamma 0.99, tau 0.005, as many updates as env steps at each
 episode's end; TD3: exploration N(0, 0.2), policy delay 2, target noise 0.2 clipped at 0.5;
-SAC: a learned temperature from 1). What SB3 does not have, `train`'s privileged critic and
-pre-tanh penalty, it goes without: SB3 is plain TD3 and SAC.
+SAC: a learned temperature from 1). `--config FILE.toml`, a `train` configuration, adds its
+`[env]` section (e.g. `[env.reward] touchdown_distance_per_m`) and its `[schedule] n_step`
+(SB3's `n_steps`). What SB3 does not have, `train`'s privileged critic and pre-tanh penalty,
+it goes without: SB3 is plain TD3 and SAC.
 
 Every policy (SB3's, and any `train` policy file given with --policy) then flies the same trials
 of scenarios a and b as `evaluate --trials N --seed S` does (trial i: seed S + i), through the
 same env, and the script prints one table: success in a and b, landing distance in b, training
 wall time and env steps.
 
-    scripts/sb3_baseline --algos td3,sac --seeds 1,2,3 --episodes 1200 --out out/sb3 \\
-        --policy ours-td3-s1=runs/td3_s1/policy.onnx
+    scripts/sb3_baseline --algos td3,sac --seeds 1,2,3 --episodes 1200 --config n3.toml \\
+        --out out/sb3 --policy ours-td3-s1=runs/td3_s1/policy.onnx
 
 A learner's run lands in OUT/ALGO_sSEED/ (model.zip, episodes.csv, result.json); a run whose
 result.json exists is not trained again. The table goes to OUT/results.md.
@@ -30,6 +32,7 @@ import json
 import math
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +52,8 @@ def parse_args(argv):
     p.add_argument("--eval-seed", type=int, default=1000, help="seed of the first trial")
     p.add_argument("--policy", action="append", default=[], metavar="NAME=FILE",
                    help="also evaluate this policy file from train (repeatable)")
+    p.add_argument("--config", type=Path,
+                   help="a train configuration TOML: its [env] section and [schedule] n_step")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--out", type=Path, default=Path("out/sb3"))
     args = p.parse_args(argv)
@@ -69,18 +74,27 @@ def parse_args(argv):
             p.error(f"--policy wants NAME=FILE with an existing file, not {item!r}")
         policies.append((name, Path(path)))
     args.policy = policies
+    args.env, args.n_step = {}, 1
+    if args.config is not None:
+        try:
+            config = tomllib.loads(args.config.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as error:
+            p.error(f"--config {args.config}: {error}")
+        args.env = config.get("env", {})
+        args.n_step = config.get("schedule", {}).get("n_step", 1)
     return args
 
 
-def make_model(algo, env, seed):
-    """An SB3 learner with the scratch preset's hyperparameters (module docs)."""
+def make_model(algo, env, seed, n_step=1):
+    """An SB3 learner with the scratch preset's hyperparameters (module docs) and n-step
+    returns."""
     from stable_baselines3 import SAC, TD3
     from stable_baselines3.common.noise import NormalActionNoise
 
     common = dict(
         learning_rate=3e-4, buffer_size=200_000, learning_starts=2_000, batch_size=128,
         tau=0.005, gamma=0.99, train_freq=(1, "episode"), gradient_steps=-1,
-        policy_kwargs=dict(net_arch=[64, 64]), seed=seed, device="cpu", verbose=0,
+        policy_kwargs=dict(net_arch=[64, 64]), n_steps=n_step, seed=seed, device="cpu", verbose=0,
     )
     if algo == "td3":
         noise = NormalActionNoise(np.zeros(3), np.full(3, 0.2))
@@ -139,8 +153,8 @@ def train(algo, seed, args):
     import uav_ugv_landing
 
     run.mkdir(parents=True, exist_ok=True)
-    env = uav_ugv_landing.LandingEnv(scenario=args.scenario, preset=PRESET)
-    model = make_model(algo, env, seed)
+    env = uav_ugv_landing.LandingEnv(scenario=args.scenario, preset=PRESET, env=args.env)
+    model = make_model(algo, env, seed, args.n_step)
     counter = episode_counter(args.episodes, run / "episodes.csv", f"sb3-{algo} s{seed}")
     start = time.monotonic()
     # The callback ends the training after the episodes; the step budget is only a bound.
@@ -163,7 +177,8 @@ def evaluate(act, scenario, args, policy_file):
     and sigma of the touchdowns' distances from the marker."""
     import uav_ugv_landing
 
-    env = uav_ugv_landing.LandingEnv(scenario=scenario, preset=PRESET, policy=policy_file)
+    env = uav_ugv_landing.LandingEnv(scenario=scenario, preset=PRESET, policy=policy_file,
+                                     env=None if policy_file else args.env)
     successes, distances = 0, []
     for i in range(args.trials):
         obs, _ = env.reset(seed=args.eval_seed + i)
