@@ -180,12 +180,13 @@ impl TrainConfig {
         match name {
             "paper" => Ok(paper),
             // From scratch, no teacher: the observation the companion builds from the LVS and
-            // PX4's telemetry, eqs. 5-6 plus a progress reward, a privileged critic, the usual
-            // off-policy schedule (one update per env step on batches of 128 after a random
-            // warm-up) instead of the paper's 50 updates per episode on batches of 16, and a
-            // penalty that keeps the actor out of tanh's tails: the best of the variants
-            // measured in docs/training.md (normalised observations and 20 s episodes did worse);
-            // the policy is the best of the actors validated every 50 episodes from the 500th.
+            // PX4's telemetry, eqs. 5-6 plus a progress reward and a touchdown-distance term, a
+            // privileged critic, the usual off-policy schedule (one update per env step on
+            // batches of 128 after a random warm-up) instead of the paper's 50 updates per
+            // episode on batches of 16, 3-step returns, and a penalty that keeps the actor out
+            // of tanh's tails: the best of the variants measured in docs/training.md
+            // (normalised observations and 20 s episodes did worse); the policy is the best of
+            // the actors validated on 40 flights every 50 episodes from the 500th.
             "scratch" => Ok(Self {
                 schedule: Schedule {
                     batch_size: 128,
@@ -194,6 +195,7 @@ impl TrainConfig {
                     updates_per_step: 1.0,
                     random_steps: 2_000,
                     privileged_critic: true,
+                    n_step: 3,
                     ..Schedule::default()
                 },
                 td3: Td3Config {
@@ -207,7 +209,7 @@ impl TrainConfig {
                 selection: Selection {
                     every: 50,
                     from: 500,
-                    flights: 20,
+                    flights: 40,
                 },
                 sac: SacConfig {
                     actor_lr: 3e-4,
@@ -219,6 +221,7 @@ impl TrainConfig {
                     layout: ObservationLayout::Lvs9AltVel,
                     reward: RewardParams {
                         progress_per_m: 10.0,
+                        touchdown_distance_per_m: 50.0,
                         ..RewardParams::default()
                     },
                     ..EnvParams::default()
