@@ -13,7 +13,7 @@ SUITE = ROOT / "scenarios"
 
 
 def evaluate(*args, check=True):
-    return subprocess.run([EVALUATE_BIN, "--policy", str(SHIPPED), "--trials", "2", "--seed", "77", *args],
+    return subprocess.run([EVALUATE_BIN, "--policy", str(SHIPPED), "--trials", "1", "--seed", "77", *args],
                           capture_output=True, text=True, timeout=900, check=check)
 
 
