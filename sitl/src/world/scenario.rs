@@ -14,6 +14,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use super::ugv::UgvParams;
 use super::wind::WindParams;
 
 /// ChaCha stream of the scenario sampler, apart from the world's streams.
@@ -351,6 +352,18 @@ impl Scenario {
             }
         }
         let limits = self.ugv_speed_limits_m_s;
+        // The UGV model clamps its speed at its top speed: a faster scenario would be flown
+        // slower than it says.
+        let top_m_s = UgvParams::default().max_speed_m_s;
+        if limits.max > top_m_s {
+            return invalid(
+                "ugv_speed_limits_m_s",
+                format!(
+                    "{} m/s is above the UGV's top speed, {top_m_s} m/s (the Husky model)",
+                    limits.max
+                ),
+            );
+        }
         if self.ugv_speed_m_s.min < limits.min || self.ugv_speed_m_s.max > limits.max {
             return invalid(
                 "ugv_speed_m_s",
@@ -525,6 +538,17 @@ mod tests {
             )
         });
         assert_eq!(negative, "`wind_max_speed_m_s`: -0.1 must not be negative");
+        let faster_than_the_ugv = error_of(|t| {
+            t.replace("ugv_speed_m_s = [0.2, 1.0]", "ugv_speed_m_s = [2.0, 4.5]")
+                .replace(
+                    "ugv_speed_limits_m_s = [0.2, 1.0]",
+                    "ugv_speed_limits_m_s = [2.0, 4.5]",
+                )
+        });
+        assert_eq!(
+            faster_than_the_ugv,
+            "`ugv_speed_limits_m_s`: 4.5 m/s is above the UGV's top speed, 1 m/s (the Husky model)"
+        );
         let unknown = error_of(|t| format!("{t}wind_speed = 3\n"));
         assert!(
             unknown.starts_with("line ") && unknown.contains("unknown field `wind_speed`"),
