@@ -16,7 +16,7 @@ use policy::Policy;
 use sitl::world::Scenario;
 use train::baseline::PidParams;
 use train::env::EnvParams;
-use train::evaluate::{run_trials, write_trials_csv, PidPilot, PolicyPilot, Summary, Trial};
+use train::evaluate::{run_trials, write_trials_csv, PidPilot, Pilot, PolicyPilot, Summary, Trial};
 use train::plots;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -168,20 +168,12 @@ impl Flyer {
         scenario: &Scenario,
         tick: &(dyn Fn() + Sync),
     ) -> anyhow::Result<Vec<Trial>> {
-        let trials = match self {
+        match self {
             Flyer::Pid => {
                 let env = EnvParams::default();
                 let pid = PidParams::default();
                 let make = || Ok(PidPilot::new(pid.clone(), &env));
-                run_trials(
-                    &env,
-                    scenario,
-                    cli.trials,
-                    cli.seed,
-                    cli.threads,
-                    &make,
-                    tick,
-                )?
+                trials(cli, &env, scenario, &make, tick)
             }
             Flyer::Policy { path, env } => {
                 let make = || {
@@ -189,19 +181,29 @@ impl Flyer {
                         .map(PolicyPilot)
                         .map_err(|e| e.to_string())
                 };
-                run_trials(
-                    env,
-                    scenario,
-                    cli.trials,
-                    cli.seed,
-                    cli.threads,
-                    &make,
-                    tick,
-                )?
+                trials(cli, env, scenario, &make, tick)
             }
-        };
-        Ok(trials)
+        }
     }
+}
+
+/// `cli.trials` trials of `scenario` from `cli.seed` on `cli.threads`, each pilot from `make`.
+fn trials<P: Pilot>(
+    cli: &Cli,
+    env: &EnvParams,
+    scenario: &Scenario,
+    make: &(dyn Fn() -> Result<P, String> + Sync),
+    tick: &(dyn Fn() + Sync),
+) -> anyhow::Result<Vec<Trial>> {
+    Ok(run_trials(
+        env,
+        scenario,
+        cli.trials,
+        cli.seed,
+        cli.threads,
+        make,
+        tick,
+    )?)
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
