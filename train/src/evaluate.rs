@@ -8,6 +8,7 @@
 //! `threads` threads, each with its own env and pilot; every trial's result depends only on its
 //! seed, so the results do not depend on the thread count.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
@@ -318,15 +319,13 @@ impl Summary {
             .filter(|t| t.success())
             .map(Trial::duration_s)
             .collect();
-        let mut failures = Vec::<(String, usize)>::new();
+        let mut counts = BTreeMap::<String, usize>::new();
         for trial in trials.iter().filter(|t| !t.success()) {
-            let reason = serde_name(trial.end.reason);
-            match failures.iter_mut().find(|(r, _)| *r == reason) {
-                Some((_, count)) => *count += 1,
-                None => failures.push((reason, 1)),
-            }
+            *counts.entry(serde_name(trial.end.reason)).or_default() += 1;
         }
-        failures.sort_by(|a, b| b.1.cmp(&a.1).then_with(|| a.0.cmp(&b.0)));
+        // By name, then (a stable sort) the most frequent first.
+        let mut failures: Vec<(String, usize)> = counts.into_iter().collect();
+        failures.sort_by(|a, b| b.1.cmp(&a.1));
         Summary {
             scenario: scenario.to_string(),
             trials: trials.len(),
