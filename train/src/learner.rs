@@ -203,6 +203,14 @@ impl Learner {
         }
     }
 
+    /// Sets what changes over the run for training `progress` (0 at the first episode, 1 at
+    /// the last) done: TD3's exploration noise ([`Td3::anneal`]); nothing for SAC.
+    pub fn anneal(&mut self, progress: f64) {
+        if let Algorithm::Td3(l) = &mut self.algorithm {
+            l.anneal(progress);
+        }
+    }
+
     /// `batch` as the networks see it: normalised if the learner normalises.
     fn prepare(&self, batch: Batch) -> candle_core::Result<Batch> {
         let Some(n) = &self.normalizer else {

@@ -310,6 +310,20 @@ impl TrainConfig {
         if !(penalty.is_finite() && penalty >= 0.0) {
             return bad("td3: pre_tanh_penalty must be a number >= 0");
         }
+        let noise = [
+            Some(self.td3.exploration_noise),
+            self.td3.exploration_noise_final,
+        ];
+        if noise
+            .into_iter()
+            .flatten()
+            .any(|std| !(std.is_finite() && std >= 0.0))
+        {
+            return bad("td3: exploration_noise and exploration_noise_final must be numbers >= 0");
+        }
+        if !(0.0..=1.0).contains(&self.td3.actor_average_tau) {
+            return bad("td3: actor_average_tau must be in [0, 1]");
+        }
         let hidden = match self.algo {
             Algo::Td3 => &self.td3.hidden,
             Algo::Sac => &self.sac.hidden,
@@ -847,6 +861,8 @@ impl Trial {
             record.dd_loss = acl.record(&proposal.task, success)?;
         }
         self.episodes_done += 1;
+        self.learner
+            .anneal(self.episodes_done as f64 / self.config.episodes as f64);
         record.episode = self.episodes_done;
         record.critic_loss = losses.critic;
         record.actor_loss = losses.actor;

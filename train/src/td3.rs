@@ -14,7 +14,13 @@
 //! white Gaussian noise (Fujimoto's) by default, or with `exploration_correlation` rho > 0 an
 //! AR(1) process per env, n_t = rho n_(t-1) + sqrt(1 - rho^2) eps_t (a discrete
 //! Ornstein-Uhlenbeck process with the same std), so that exploration moves the UAV somewhere
-//! instead of averaging out within a few control periods ([`Exploration`]).
+//! instead of averaging out within a few control periods ([`Exploration`]). With
+//! `exploration_noise_final` the std falls linearly over the run ([`Td3::anneal`]).
+//!
+//! With `actor_average_tau > 0` a running average of the actor's weights (Polyak averaging
+//! along the training trajectory, as the targets of eq. 4 but slower) is the actor that
+//! deploys: a snapshot of it is not the single point of the actor's wandering that the
+//! snapshot happened to hit.
 //!
 //! Learning from demonstrations (TD3+BC, Fujimoto & Gu 2021): given a mini-batch of
 //! demonstrated transitions (s_d, a_d) and a weight alpha, the actor instead minimises
@@ -71,6 +77,18 @@ pub struct Td3Config {
     /// white noise (Fujimoto's); rho decorrelates in about 1 / (1 - rho) steps.
     #[arg(long, default_value_t = 0.0)]
     pub exploration_correlation: f64,
+    /// Std of the exploration noise at the end of training: the std falls linearly from
+    /// `exploration_noise` at the first episode to this at the last (none: constant,
+    /// Fujimoto's). Late in training the critic then learns from touchdowns flown close to
+    /// the deterministic actor that deploys, not from ones scattered by the noise.
+    #[arg(long)]
+    pub exploration_noise_final: Option<f64>,
+    /// Rate of the actor's running weight average (0: none, Fujimoto's). After every actor
+    /// update the average moves this far towards the actor, as a target network does. The
+    /// average is the actor that deploys (exported, validated, flown without exploration);
+    /// the actor itself explores and learns. 1 / rate actor updates is its memory.
+    #[arg(long, default_value_t = 0.0)]
+    pub actor_average_tau: f64,
 }
 
 impl Default for Td3Config {
@@ -87,6 +105,8 @@ impl Default for Td3Config {
             exploration_noise: 0.1,
             pre_tanh_penalty: 0.0,
             exploration_correlation: 0.0,
+            exploration_noise_final: None,
+            actor_average_tau: 0.0,
         }
     }
 }
@@ -116,6 +136,8 @@ pub struct Td3 {
     varmap: VarMap,
     actor: Net,
     actor_target: Net,
+    /// The actor's running weight average, with `actor_average_tau > 0`.
+    actor_average: Option<Net>,
     critic1: Net,
     critic2: Net,
     critic1_target: Net,
@@ -124,6 +146,8 @@ pub struct Td3 {
     critic_opt: AdamW,
     rng: ChaCha8Rng,
     updates: usize,
+    /// The exploration noise's std now (`Td3::anneal`).
+    exploration_std: f64,
 }
 
 impl Td3 {
@@ -165,6 +189,23 @@ impl Td3 {
         actor_target.copy_from(&actor)?;
         critic1_target.copy_from(&critic1)?;
         critic2_target.copy_from(&critic2)?;
+        // A copy of the actor: its initial draws, from a stream of its own, are overwritten,
+        // and the learner's stream stays that of a run without it.
+        let actor_average = if config.actor_average_tau > 0.0 {
+            let average = Net::new(
+                &varmap,
+                "actor_average",
+                &sizes(n_obs, n_act),
+                Hidden::Relu,
+                &mut ChaCha8Rng::seed_from_u64(0),
+                &device,
+            )?;
+            average.copy_from(&actor)?;
+            Some(average)
+        } else {
+            None
+        };
+        let exploration_std = config.exploration_noise;
         let actor_opt = adam(actor.vars(), config.actor_lr)?;
         let critic_opt = adam([critic1.vars(), critic2.vars()].concat(), config.critic_lr)?;
         Ok(Self {
@@ -174,6 +215,7 @@ impl Td3 {
             varmap,
             actor,
             actor_target,
+            actor_average,
             critic1,
             critic2,
             critic1_target,
@@ -182,18 +224,34 @@ impl Td3 {
             critic_opt,
             rng,
             updates: 0,
+            exploration_std,
         })
     }
 
-    /// The action for one observation: tanh(actor), plus the next exploration noise of
-    /// `explore`'s env when exploring.
+    /// Sets the exploration noise for training `progress` (0 at the first episode, 1 at the
+    /// last) done: `exploration_noise`, falling linearly to `exploration_noise_final`.
+    pub fn anneal(&mut self, progress: f64) {
+        let c = &self.config;
+        if let Some(last) = c.exploration_noise_final {
+            let t = progress.clamp(0.0, 1.0);
+            self.exploration_std = c.exploration_noise + t * (last - c.exploration_noise);
+        }
+    }
+
+    /// The action for one observation: tanh(actor) plus the next exploration noise of
+    /// `explore`'s env when exploring, else tanh(the deployed actor).
     pub fn act(
         &mut self,
         obs: &[f32],
         explore: Option<&mut Exploration>,
     ) -> candle_core::Result<Vec<f32>> {
-        let mut action = first_row(&self.actor.forward(&row(obs, &self.device)?)?.tanh()?)?;
-        let std = self.config.exploration_noise as f32;
+        let net = if explore.is_some() {
+            &self.actor
+        } else {
+            self.actor()
+        };
+        let mut action = first_row(&net.forward(&row(obs, &self.device)?)?.tanh()?)?;
+        let std = self.exploration_std as f32;
         if let Some(exploration) = explore.filter(|_| std > 0.0) {
             let noise =
                 Normal::new(0.0, std).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
@@ -272,13 +330,17 @@ impl Td3 {
             self.actor_target.soft_update_from(&self.actor, tau)?;
             self.critic1_target.soft_update_from(&self.critic1, tau)?;
             self.critic2_target.soft_update_from(&self.critic2, tau)?;
+            if let Some(average) = &self.actor_average {
+                average.soft_update_from(&self.actor, self.config.actor_average_tau)?;
+            }
         }
         Ok(losses)
     }
 
-    /// The deployed actor: its layers, the last one to be squashed by tanh.
+    /// The deployed actor (the running average, if any): its layers, the last one to be
+    /// squashed by tanh.
     pub fn actor(&self) -> &Net {
-        &self.actor
+        self.actor_average.as_ref().unwrap_or(&self.actor)
     }
 
     /// Every network's parameters (actor, critics, targets), for a safetensors checkpoint.
@@ -343,10 +405,17 @@ mod tests {
 
     /// `updates` updates on the demonstrations with TD3+BC weight `alpha` (None: plain TD3);
     /// the distance before and after, and the actor's outputs at a probe.
-    fn clone_demos(alpha: Option<f64>, updates: usize, seed: u64) -> (f32, f32, Vec<f32>) {
+    /// `actor_average_tau`: the deployed actor's averaging rate.
+    fn clone_demos(
+        alpha: Option<f64>,
+        updates: usize,
+        seed: u64,
+        actor_average_tau: f64,
+    ) -> (f32, f32, Vec<f32>) {
         let config = Td3Config {
             actor_lr: 1e-3,
             hidden: vec![32, 32],
+            actor_average_tau,
             ..Td3Config::default()
         };
         let mut td3 = Td3::new(config, 2, 2, 3, seed).unwrap();
@@ -364,7 +433,7 @@ mod tests {
 
     #[test]
     fn behaviour_cloning_moves_the_actor_to_the_demonstrations() {
-        let (before, after, _) = clone_demos(Some(0.0), 600, 1);
+        let (before, after, _) = clone_demos(Some(0.0), 600, 1, 0.0);
         assert!(
             after < 0.1 * before && after < 0.01,
             "before {before}, after {after}"
@@ -375,9 +444,9 @@ mod tests {
     fn td3_bc_stays_nearer_the_demonstrations_than_td3() {
         // The toy's reward says nothing about the action, so plain TD3 follows an arbitrary
         // critic; TD3+BC's MSE term keeps pulling towards the demonstrated actions.
-        let (_, td3, _) = clone_demos(None, 600, 1);
-        let (_, td3_bc, _) = clone_demos(Some(2.5), 600, 1);
-        let (_, td3_bc_light, _) = clone_demos(Some(0.25), 600, 1);
+        let (_, td3, _) = clone_demos(None, 600, 1, 0.0);
+        let (_, td3_bc, _) = clone_demos(Some(2.5), 600, 1, 0.0);
+        let (_, td3_bc_light, _) = clone_demos(Some(0.25), 600, 1, 0.0);
         assert!(td3_bc < td3, "TD3+BC {td3_bc}, TD3 {td3}");
         assert!(
             td3_bc_light < td3_bc,
@@ -387,26 +456,50 @@ mod tests {
 
     #[test]
     fn learning_from_demonstrations_repeats_bit_for_bit() {
-        let a = clone_demos(Some(2.5), 20, 3);
-        let b = clone_demos(Some(2.5), 20, 3);
+        let a = clone_demos(Some(2.5), 20, 3, 0.0);
+        let b = clone_demos(Some(2.5), 20, 3, 0.0);
         assert_eq!(a.2, b.2);
         assert_eq!(a.1.to_bits(), b.1.to_bits());
         assert_ne!(
             a.2,
-            clone_demos(Some(2.5), 20, 4).2,
+            clone_demos(Some(2.5), 20, 4, 0.0).2,
             "another seed, other weights"
         );
     }
 
-    /// The noise added to a fixed observation's action over `steps` exploring steps.
-    fn exploration_noise(correlation: f64, steps: usize) -> Vec<f32> {
+    #[test]
+    fn the_deployed_actor_is_the_running_average_of_the_actor() {
+        // Rate 1: the average is the actor, and the training is the same bit for bit.
+        let plain = clone_demos(Some(0.0), 50, 1, 0.0);
+        assert_eq!(clone_demos(Some(0.0), 50, 1, 1.0), plain);
+        // A rate too small to move it: the deployed actor is the initial one, while the actor
+        // itself has learned the demonstrations (the behaviour cloning test, 600 updates).
+        let (before, after, _) = clone_demos(Some(0.0), 600, 1, 1e-9);
+        assert!(
+            (after - before).abs() < 1e-4 * before,
+            "{before} -> {after}"
+        );
+        let (_, slow, _) = clone_demos(Some(0.0), 600, 1, 0.01);
+        assert!(slow < before && slow > clone_demos(Some(0.0), 600, 1, 0.0).1);
+    }
+
+    /// The noise added to a fixed observation's action over `steps` exploring steps, at
+    /// training `progress` with `final_std` the exploration's last std.
+    fn exploration_noise(
+        correlation: f64,
+        steps: usize,
+        final_std: Option<f64>,
+        progress: f64,
+    ) -> Vec<f32> {
         let config = Td3Config {
             hidden: vec![8],
             exploration_noise: 0.1,
             exploration_correlation: correlation,
+            exploration_noise_final: final_std,
             ..Td3Config::default()
         };
         let mut td3 = Td3::new(config, 2, 2, 1, 5).unwrap();
+        td3.anneal(progress);
         let obs = [0.1, -0.2];
         let mean = td3.act(&obs, None).unwrap()[0];
         let mut exploration = Exploration::default();
@@ -418,7 +511,7 @@ mod tests {
     #[test]
     fn correlated_exploration_keeps_its_std_and_carries_over_from_step_to_step() {
         for rho in [0.0f32, 0.9] {
-            let noise = exploration_noise(f64::from(rho), 20_000);
+            let noise = exploration_noise(f64::from(rho), 20_000, None, 1.0);
             let n = noise.len() as f32;
             let std = (noise.iter().map(|v| v * v).sum::<f32>() / n).sqrt();
             let lag1 = noise.windows(2).map(|w| w[0] * w[1]).sum::<f32>() / (n * std * std);
@@ -427,6 +520,15 @@ mod tests {
                 (lag1 - rho).abs() < 0.05,
                 "rho {rho}: lag-1 correlation {lag1}"
             );
+        }
+    }
+
+    #[test]
+    fn annealed_exploration_falls_linearly_to_its_last_std() {
+        for (progress, want) in [(0.0, 0.1f32), (0.5, 0.075), (1.0, 0.05), (2.0, 0.05)] {
+            let noise = exploration_noise(0.0, 20_000, Some(0.05), progress);
+            let std = (noise.iter().map(|v| v * v).sum::<f32>() / noise.len() as f32).sqrt();
+            assert!((std - want).abs() < 0.004, "progress {progress}: std {std}");
         }
     }
 
