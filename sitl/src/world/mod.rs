@@ -11,6 +11,8 @@ pub mod scenario;
 pub mod ugv;
 pub mod wind;
 
+use std::collections::VecDeque;
+
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -197,6 +199,11 @@ pub struct World {
     ugv_start_step: Option<u64>,
     end: Option<EpisodeEnd>,
     quarantined: bool,
+    /// Setpoints given but not yet in effect (`setpoint_delay_s`), each with the physics step
+    /// it takes effect at, oldest first.
+    delayed: VecDeque<(u64, TrajectorySetpoint)>,
+    /// The setpoint in effect under a delay (None: none has taken effect yet).
+    in_effect: Option<TrajectorySetpoint>,
 }
 
 impl World {
@@ -211,10 +218,14 @@ impl World {
             acceleration_ned_m_s2: Vector3::zeros(),
             thrust_normalized: 0.0,
         };
+        let mut params = params.clone();
+        if let Some(top_m_s) = spec.ugv_top_speed_m_s {
+            params.ugv.max_speed_m_s = top_m_s;
+        }
         let mut world = World {
             spec: spec.clone(),
-            params: params.clone(),
             quad: QuadModel::new(&params.quad, params.integration.dt_s),
+            params,
             control: MulticopterControl::default(),
             uav,
             estimate: uav,
@@ -236,6 +247,8 @@ impl World {
             ugv_start_step: None,
             end: None,
             quarantined: false,
+            delayed: VecDeque::new(),
+            in_effect: None,
         };
         world.estimate = world.estimated();
         world
@@ -248,6 +261,9 @@ impl World {
     /// and the episode ends with `LossOfControl`.
     ///
     /// The rounding carries over: steps of 0.01 s at 250 Hz alternate 2 and 3 physics steps.
+    ///
+    /// With the spec's `setpoint_delay_s`, `setpoint` takes effect that much later (rounded to
+    /// whole physics steps); until the first one does, the controller flies the newest.
     pub fn step(&mut self, setpoint: &TrajectorySetpoint, armed: bool, dt_s: f64) {
         let physics_dt_s = self.params.integration.dt_s;
         if !(dt_s.is_finite() && dt_s > 0.0 && physics_dt_s > 0.0) {
@@ -256,8 +272,25 @@ impl World {
         self.pending_s += dt_s;
         let steps = (self.pending_s / physics_dt_s + 0.5).floor();
         self.pending_s -= steps * physics_dt_s;
+        let delay_steps = (self.spec.setpoint_delay_s / physics_dt_s).round() as u64;
+        if delay_steps > 0 {
+            self.delayed
+                .push_back((self.steps + delay_steps, *setpoint));
+        }
         for _ in 0..steps as u64 {
-            self.physics_step(setpoint, armed, physics_dt_s);
+            while let Some(&(due, next)) = self.delayed.front() {
+                if due > self.steps {
+                    break;
+                }
+                self.in_effect = Some(next);
+                self.delayed.pop_front();
+            }
+            let flown = if delay_steps > 0 {
+                self.in_effect.unwrap_or(*setpoint)
+            } else {
+                *setpoint
+            };
+            self.physics_step(&flown, armed, physics_dt_s);
         }
     }
 
@@ -493,6 +526,11 @@ impl World {
             estimate.velocity_ned_m_s += gaussian() * noise.velocity_std_m_s;
         }
         estimate
+    }
+
+    /// The episode.
+    pub fn spec(&self) -> &EpisodeSpec {
+        &self.spec
     }
 
     /// Simulation time, seconds since the world was created.
@@ -783,6 +821,61 @@ mod tests {
             );
             assert!(world.ugv().heading_rad != 0.0, "the UGV curved");
         }
+    }
+
+    #[test]
+    fn a_setpoint_delay_shifts_the_response_by_the_delay() {
+        // From a hover, a step to 1 m/s north: with a 100 ms delay nothing moves for the first
+        // 25 physics steps (100 ms), and the response then trails the undelayed one.
+        let trace = |delay_s: f64| {
+            let spec = EpisodeSpec {
+                setpoint_delay_s: delay_s,
+                ..spec("a", 3)
+            };
+            let mut world = World::new(&spec, &WorldParams::default(), 3);
+            take_off(&mut world);
+            let north = TrajectorySetpoint::velocity(Vector3::new(1.0, 0.0, 0.0), 0.0);
+            let hover = TrajectorySetpoint::velocity(Vector3::zeros(), 0.0);
+            fly(&mut world, &hover, 1.0);
+            let start_s = world.t_s();
+            let mut trace = Vec::new();
+            while world.t_s() < start_s + 1.0 {
+                world.step(&north, true, 0.004);
+                trace.push(world.uav().velocity_ned_m_s.x);
+            }
+            trace
+        };
+        let (now, late) = (trace(0.0), trace(0.1));
+        assert!(now[100] > 0.2, "the step is flown: {}", now[100]);
+        assert!(
+            late[..24].iter().all(|v| v.abs() < 0.01),
+            "{:?}",
+            &late[..24]
+        );
+        assert!(now[25] - late[25] > 0.01, "{} vs {}", now[25], late[25]);
+    }
+
+    #[test]
+    fn the_ugv_drives_at_a_scenario_top_speed_above_the_huskys() {
+        let top_speed = |ugv_top_speed_m_s| {
+            let spec = EpisodeSpec {
+                ugv_speed_m_s: 4.0,
+                ugv_speed_max_m_s: 4.5,
+                ugv_top_speed_m_s,
+                ..spec("a", 4)
+            };
+            let mut world = World::new(&spec, &WorldParams::default(), 4);
+            take_off(&mut world);
+            let hover = TrajectorySetpoint::hold_position(Vector3::new(0.0, 0.0, -3.6), 0.0);
+            fly(&mut world, &hover, 8.0);
+            world.ugv().velocity_ned_m_s().norm()
+        };
+        assert!((top_speed(None) - 1.0).abs() < 1e-6, "{}", top_speed(None));
+        assert!(
+            (top_speed(Some(4.5)) - 4.0).abs() < 1e-3,
+            "{}",
+            top_speed(Some(4.5))
+        );
     }
 
     #[test]

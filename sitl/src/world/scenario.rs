@@ -17,6 +17,9 @@ use serde::{Deserialize, Serialize};
 use super::ugv::UgvParams;
 use super::wind::WindParams;
 
+/// The longest `setpoint_delay_s` a scenario may ask for, s.
+pub const MAX_SETPOINT_DELAY_S: f64 = 2.0;
+
 /// ChaCha stream of the scenario sampler, apart from the world's streams.
 const SAMPLER_STREAM: u64 = 0x5343_454e; // "SCEN"
 
@@ -108,6 +111,40 @@ pub struct Scenario {
     /// A plate touchdown within this horizontal distance of the marker centre is a success, m
     /// (paper 4.2: 0.8).
     pub success_radius_m: f64,
+    /// The UGV's start offset from home (`ugv_start_north_m`, `ugv_start_east_m`) turned about
+    /// home by this angle, rad, clockwise seen from above (absent: not turned, the paper's).
+    /// `[-pi, pi]` starts the UGV in any direction.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ugv_start_bearing_rad: Option<Range>,
+    /// The UGV model's top speed, m/s (absent: the Husky's, 1 m/s); `ugv_speed_limits_m_s`
+    /// must stay below it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ugv_top_speed_m_s: Option<f64>,
+    /// Time between a setpoint and its taking effect on the vehicle, s (absent: 0): the
+    /// companion's frame-to-setpoint time plus the link and PX4's response, which PX4 users
+    /// measure at around 100-150 ms.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub setpoint_delay_s: f64,
+    /// The light's brightness, a factor on the camera's exposure gain (absent: 1, daylight;
+    /// dusk is a fraction of it).
+    #[serde(default = "daylight", skip_serializing_if = "is_daylight")]
+    pub light_gain: f64,
+    /// Gaussian sensor noise the light adds to the camera's own, gray levels (absent: 0; a
+    /// camera at dusk raises its gain, and its noise with it).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub sensor_noise_std: f64,
+}
+
+fn is_zero(value: &f64) -> bool {
+    *value == 0.0
+}
+
+fn daylight() -> f64 {
+    1.0
+}
+
+fn is_daylight(gain: &f64) -> bool {
+    *gain == 1.0
 }
 
 /// Why a scenario could not be had.
@@ -174,6 +211,11 @@ fn still() -> Scenario {
         arena_radius_m: 100.0,
         ceiling_m: 15.0,
         success_radius_m: 0.8,
+        ugv_start_bearing_rad: None,
+        ugv_top_speed_m_s: None,
+        setpoint_delay_s: 0.0,
+        light_gain: 1.0,
+        sensor_noise_std: 0.0,
     }
 }
 
@@ -331,7 +373,10 @@ impl Scenario {
         let flip = self
             .ugv_turn_flip_period_s
             .map(|r| ("ugv_turn_flip_period_s", r, Some(f64::MIN_POSITIVE)));
-        for (field, range, lowest) in ranges.into_iter().chain(flip) {
+        let bearing = self
+            .ugv_start_bearing_rad
+            .map(|r| ("ugv_start_bearing_rad", r, None));
+        for (field, range, lowest) in ranges.into_iter().chain(flip).chain(bearing) {
             if !(range.min.is_finite() && range.max.is_finite()) {
                 return invalid(
                     field,
@@ -354,14 +399,41 @@ impl Scenario {
         let limits = self.ugv_speed_limits_m_s;
         // The UGV model clamps its speed at its top speed: a faster scenario would be flown
         // slower than it says.
-        let top_m_s = UgvParams::default().max_speed_m_s;
+        let top_m_s = match self.ugv_top_speed_m_s {
+            Some(top_m_s) if !(top_m_s.is_finite() && top_m_s > 0.0) => {
+                return invalid("ugv_top_speed_m_s", format!("{top_m_s} must be positive"));
+            }
+            Some(top_m_s) => top_m_s,
+            None => UgvParams::default().max_speed_m_s,
+        };
         if limits.max > top_m_s {
+            let model = match self.ugv_top_speed_m_s {
+                Some(_) => "ugv_top_speed_m_s",
+                None => "the Husky model; set ugv_top_speed_m_s for a faster vehicle",
+            };
             return invalid(
                 "ugv_speed_limits_m_s",
                 format!(
-                    "{} m/s is above the UGV's top speed, {top_m_s} m/s (the Husky model)",
+                    "{} m/s is above the UGV's top speed, {top_m_s} m/s ({model})",
                     limits.max
                 ),
+            );
+        }
+        if !(self.light_gain.is_finite() && self.light_gain > 0.0) {
+            return invalid(
+                "light_gain",
+                format!("{} must be positive", self.light_gain),
+            );
+        }
+        let noise = self.sensor_noise_std;
+        if !(noise.is_finite() && noise >= 0.0) {
+            return invalid("sensor_noise_std", format!("{noise} must not be negative"));
+        }
+        let delay_s = self.setpoint_delay_s;
+        if !(delay_s.is_finite() && (0.0..=MAX_SETPOINT_DELAY_S).contains(&delay_s)) {
+            return invalid(
+                "setpoint_delay_s",
+                format!("{delay_s} must be in [0, {MAX_SETPOINT_DELAY_S}] s"),
             );
         }
         if self.ugv_speed_m_s.min < limits.min || self.ugv_speed_m_s.max > limits.max {
@@ -402,7 +474,7 @@ impl Scenario {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         rng.set_stream(SAMPLER_STREAM);
         let rng = &mut rng;
-        EpisodeSpec {
+        let mut spec = EpisodeSpec {
             name: self.name.clone(),
             seed,
             ugv_speed_m_s: self.ugv_speed_m_s.sample(rng),
@@ -425,7 +497,19 @@ impl Scenario {
             arena_radius_m: self.arena_radius_m,
             ceiling_m: self.ceiling_m,
             success_radius_m: self.success_radius_m,
+            ugv_top_speed_m_s: self.ugv_top_speed_m_s,
+            setpoint_delay_s: self.setpoint_delay_s,
+            light_gain: self.light_gain,
+            sensor_noise_std: self.sensor_noise_std,
+        };
+        // Drawn last, so that scenarios without it draw as before.
+        if let Some(bearing) = self.ugv_start_bearing_rad {
+            let (sin, cos) = bearing.sample(rng).sin_cos();
+            let (north, east) = (spec.ugv_start_north_m, spec.ugv_start_east_m);
+            spec.ugv_start_north_m = cos * north - sin * east;
+            spec.ugv_start_east_m = sin * north + cos * east;
         }
+        spec
     }
 }
 
@@ -470,6 +554,18 @@ pub struct EpisodeSpec {
     pub ceiling_m: f64,
     /// Success radius around the marker centre, m.
     pub success_radius_m: f64,
+    /// The UGV model's top speed, m/s (None: the world's UGV model's).
+    #[serde(default)]
+    pub ugv_top_speed_m_s: Option<f64>,
+    /// Time between a setpoint and its taking effect, s.
+    #[serde(default)]
+    pub setpoint_delay_s: f64,
+    /// The light's brightness, a factor on the camera's exposure gain.
+    #[serde(default = "daylight")]
+    pub light_gain: f64,
+    /// Sensor noise the light adds, gray levels.
+    #[serde(default)]
+    pub sensor_noise_std: f64,
 }
 
 impl EpisodeSpec {
@@ -547,8 +643,37 @@ mod tests {
         });
         assert_eq!(
             faster_than_the_ugv,
-            "`ugv_speed_limits_m_s`: 4.5 m/s is above the UGV's top speed, 1 m/s (the Husky model)"
+            "`ugv_speed_limits_m_s`: 4.5 m/s is above the UGV's top speed, 1 m/s (the Husky \
+             model; set ugv_top_speed_m_s for a faster vehicle)"
         );
+        let fast = |top: &str| {
+            Scenario::frontier().to_toml_string().replace(
+                "ugv_speed_limits_m_s = [0.2, 1.0]",
+                &format!("ugv_speed_limits_m_s = [0.2, 4.5]\nugv_top_speed_m_s = {top}"),
+            )
+        };
+        let car = Scenario::from_toml_str(&fast("5.0")).expect("a car may drive 4.5 m/s");
+        assert_eq!(car.ugv_top_speed_m_s, Some(5.0));
+        assert_eq!(car.sample(1).ugv_top_speed_m_s, Some(5.0));
+        let slow_car = Scenario::from_toml_str(&fast("4.0")).expect_err("too slow");
+        assert_eq!(
+            slow_car.to_string(),
+            "`ugv_speed_limits_m_s`: 4.5 m/s is above the UGV's top speed, 4 m/s \
+             (ugv_top_speed_m_s)"
+        );
+        let no_car = Scenario::from_toml_str(&fast("-1")).expect_err("negative");
+        assert_eq!(
+            no_car.to_string(),
+            "`ugv_top_speed_m_s`: -1 must be positive"
+        );
+        let late = error_of(|t| format!("{t}setpoint_delay_s = 3.0\n"));
+        assert_eq!(late, "`setpoint_delay_s`: 3 must be in [0, 2] s");
+        let dark = error_of(|t| format!("{t}light_gain = 0.0\n"));
+        assert_eq!(dark, "`light_gain`: 0 must be positive");
+        let noise = error_of(|t| format!("{t}sensor_noise_std = -2.0\n"));
+        assert_eq!(noise, "`sensor_noise_std`: -2 must not be negative");
+        let bearing = error_of(|t| format!("{t}ugv_start_bearing_rad = [1.0, -1.0]\n"));
+        assert_eq!(bearing, "`ugv_start_bearing_rad`: min 1 > max -1");
         let unknown = error_of(|t| format!("{t}wind_speed = 3\n"));
         assert!(
             unknown.starts_with("line ") && unknown.contains("unknown field `wind_speed`"),
@@ -624,6 +749,44 @@ mod tests {
             (0.6, 0.0, 0.0)
         );
         assert_eq!(a.wind, WindParams::CALM);
+    }
+
+    #[test]
+    fn a_start_bearing_turns_the_start_offset_about_home() {
+        let around = Scenario {
+            ugv_start_north_m: Range::fixed(5.0),
+            ugv_start_east_m: Range::fixed(1.0),
+            ugv_start_bearing_rad: Some(Range::new(-PI, PI)),
+            ..Scenario::b()
+        };
+        let mut quadrants = [0; 4];
+        for seed in 0..200 {
+            let spec = around.sample(seed);
+            let (n, e) = (spec.ugv_start_north_m, spec.ugv_start_east_m);
+            assert!((n.hypot(e) - 26f64.sqrt()).abs() < 1e-9, "{n}, {e}");
+            quadrants[usize::from(n < 0.0) * 2 + usize::from(e < 0.0)] += 1;
+        }
+        assert!(quadrants.iter().all(|&q| q > 30), "{quadrants:?}");
+        // A quarter turn clockwise seen from above: north becomes east.
+        let quarter = Scenario {
+            ugv_start_bearing_rad: Some(Range::fixed(PI / 2.0)),
+            ..around.clone()
+        };
+        let spec = quarter.sample(1);
+        assert!((spec.ugv_start_north_m - -1.0).abs() < 1e-9);
+        assert!((spec.ugv_start_east_m - 5.0).abs() < 1e-9);
+        // Everything else is drawn as without a bearing.
+        let unturned = Scenario {
+            ugv_start_bearing_rad: None,
+            ..around.clone()
+        };
+        let (a, b) = (around.sample(7), unturned.sample(7));
+        assert_eq!(
+            (a.ugv_speed_m_s, a.ugv_start_heading_rad, a.wind),
+            (b.ugv_speed_m_s, b.ugv_start_heading_rad, b.wind)
+        );
+        let text = around.to_toml_string();
+        assert_eq!(Scenario::from_toml_str(&text).expect("reads back"), around);
     }
 
     #[test]
