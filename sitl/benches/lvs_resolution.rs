@@ -20,7 +20,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use sitl::camera::views::{view_with_marker, view_without_marker, ViewRanges};
-use sitl::camera::{Camera, CameraParams, Scene};
+use sitl::camera::{Camera, CameraParams, Light, Scene};
 use sitl::world::{UgvParams, UgvState};
 
 const RESOLUTIONS: [(u32, u32); 5] = [(320, 240), (424, 240), (480, 360), (560, 420), (640, 480)];
@@ -59,6 +59,7 @@ fn descent_scene(i: usize, ugv: &UgvParams) -> Scene {
         attitude,
         ugv: UgvState::parked(0.0, 0.0, 0.3),
         ugv_params: *ugv,
+        light: Light::default(),
     }
 }
 

@@ -469,7 +469,7 @@ impl LandingEnv {
     /// With `skip_blind_acquisitions` no acquisition runs while the marker is out of view.
     fn observe(&mut self) {
         let (w, h) = self.frame.dimensions();
-        let partial = self.params.partial_frames && self.camera.renders_regions();
+        let partial = self.params.partial_frames && self.camera.renders_regions(&self.world);
         if !partial {
             self.camera.render(&self.world, &mut self.frame);
         } else if let Some(region) = self.lvs.region_to_process(w, h) {

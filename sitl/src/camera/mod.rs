@@ -188,6 +188,27 @@ pub struct Scene {
     pub ugv: UgvState,
     /// The UGV's geometry, with the marker's place on the plate.
     pub ugv_params: UgvParams,
+    /// The light on the scene.
+    pub light: Light,
+}
+
+/// The light of a scenario, on top of the camera's own exposure and noise.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Light {
+    /// The scene's brightness, a factor on the camera's exposure gain (1: daylight).
+    pub gain: f64,
+    /// Gaussian sensor noise the low light adds to the camera's own, gray levels (the two add
+    /// in variance).
+    pub noise_std: f64,
+}
+
+impl Default for Light {
+    fn default() -> Self {
+        Self {
+            gain: 1.0,
+            noise_std: 0.0,
+        }
+    }
 }
 
 impl Scene {
@@ -198,6 +219,10 @@ impl Scene {
             attitude: world.uav().attitude,
             ugv: *world.ugv(),
             ugv_params: *world.ugv_params(),
+            light: Light {
+                gain: world.spec().light_gain,
+                noise_std: world.spec().sensor_noise_std,
+            },
         }
     }
 }
@@ -399,17 +424,19 @@ impl Camera {
         sensor::expose(
             pixels,
             width,
-            p.exposure_gain as f32,
-            p.noise_std as f32,
+            (p.exposure_gain * scene.light.gain) as f32,
+            p.noise_std.hypot(scene.light.noise_std) as f32,
             &mut self.noise,
         );
     }
 
-    /// Whether [`Camera::render_region`] can render part of a frame: each pixel then depends
-    /// on the scene alone (no sensor noise, whose draws run row by row; no blur, which mixes
-    /// neighbours).
-    pub fn renders_regions(&self) -> bool {
-        self.params.noise_std == 0.0 && self.params.blur_radius_px == 0
+    /// Whether [`Camera::render_region`] can render part of the world's frame: each pixel
+    /// then depends on the scene alone (no sensor noise, the camera's or the light's, whose
+    /// draws run row by row; no blur, which mixes neighbours).
+    pub fn renders_regions(&self, world: &World) -> bool {
+        self.params.noise_std == 0.0
+            && world.spec().sensor_noise_std == 0.0
+            && self.params.blur_radius_px == 0
     }
 
     /// Renders the pixels `[x0, y0, x1, y1)` of the world's frame into `out` (of the camera's
@@ -418,17 +445,18 @@ impl Camera {
     /// Pixels outside the region may be rendered too; the others keep what `out` held.
     pub fn render_region(&mut self, world: &World, out: &mut GrayImage, region: [u32; 4]) {
         let (w, h) = (self.params.width_px, self.params.height_px);
-        if out.dimensions() != (w, h) || !self.renders_regions() {
+        if out.dimensions() != (w, h) || !self.renders_regions(world) {
             return self.render(world, out);
         }
-        let setup = self.setup(&Scene::of(world));
+        let scene = Scene::of(world);
+        let setup = self.setup(&scene);
         let width = w as usize;
         let [x0, y0, x1, y1] = region.map(|v| v as usize);
         let (x1, y1) = (x1.min(width), y1.min(h as usize));
         if x0 >= x1 || y0 >= y1 {
             return;
         }
-        let gain = self.params.exposure_gain as f32;
+        let gain = (self.params.exposure_gain * scene.light.gain) as f32;
         let pixels: &mut [u8] = out;
         for (v, row) in pixels.chunks_exact_mut(width).enumerate().take(y1).skip(y0) {
             self.render_row(&setup, v, row, x0..x1);

@@ -1,5 +1,5 @@
 use super::*;
-use crate::world::{Scenario, WorldParams};
+use crate::world::{EpisodeSpec, Scenario, WorldParams};
 
 const MARKER_SIDE_M: f64 = 0.5;
 
@@ -28,6 +28,7 @@ fn scene_above_marker(height_m: f64, roll: f64, pitch: f64, yaw: f64) -> Scene {
         attitude: UnitQuaternion::from_euler_angles(roll, pitch, yaw),
         ugv,
         ugv_params,
+        light: Light::default(),
     }
 }
 
@@ -492,4 +493,56 @@ fn a_magnified_ground_is_smooth_not_blocks() {
     );
     let largest_step = pairs.iter().map(|(a, b)| a.abs_diff(*b)).max().unwrap_or(0);
     assert!(largest_step > 10, "still textured");
+}
+
+#[test]
+fn a_scenarios_dusk_darkens_the_frame_and_adds_its_noise_to_the_cameras() {
+    let frame = |light_gain: f64, sensor_noise_std: f64, camera_noise_std: f64| {
+        let spec = EpisodeSpec {
+            light_gain,
+            sensor_noise_std,
+            ..Scenario::a().sample(2)
+        };
+        let world = World::new(&spec, &WorldParams::default(), 2);
+        let mut camera = black_marker_camera(CameraParams {
+            noise_std: camera_noise_std,
+            ..params(160, 120)
+        });
+        let mut out = GrayImage::new(160, 120);
+        // A region, which falls back to the whole frame when noise is on.
+        let partial = camera.renders_regions(&world);
+        camera.render_region(&world, &mut out, [0, 0, 160, 120]);
+        (out, partial)
+    };
+    let mean = |i: &GrayImage| {
+        i.as_raw().iter().map(|&v| f64::from(v)).sum::<f64>() / i.as_raw().len() as f64
+    };
+    let std_from = |a: &GrayImage, b: &GrayImage| {
+        let n = a.as_raw().len() as f64;
+        let sum: f64 = a
+            .as_raw()
+            .iter()
+            .zip(b.as_raw())
+            .map(|(&a, &b)| (f64::from(a) - f64::from(b)).powi(2))
+            .sum();
+        (sum / n).sqrt()
+    };
+    let (day, day_partial) = frame(1.0, 0.0, 0.0);
+    let (dark, _) = frame(0.4, 0.0, 0.0);
+    assert!(day_partial, "daylight without noise renders regions");
+    assert!(
+        (mean(&dark) / mean(&day) - 0.4).abs() < 0.02,
+        "{} {}",
+        mean(&dark),
+        mean(&day)
+    );
+    // The scene's 3 and the camera's 4 gray levels add in variance: 5 (the ground is well
+    // inside 0..=255, so the clamp does not cut the noise).
+    let (dusk, dusk_partial) = frame(0.4, 3.0, 4.0);
+    assert!(
+        !dusk_partial,
+        "noise is drawn row by row: whole frames only"
+    );
+    let std = std_from(&dusk, &dark);
+    assert!((std - 5.0).abs() < 0.3, "{std}");
 }

@@ -5,7 +5,7 @@
 use nalgebra::{UnitQuaternion, Vector3};
 use rand::Rng;
 
-use super::{Camera, Scene};
+use super::{Camera, Light, Scene};
 use crate::world::{UgvParams, UgvState};
 
 /// The ranges views are drawn from. Default: the LVS requirement (altitude 0.6-4 m above the
@@ -107,6 +107,7 @@ pub fn view_with_marker(
             attitude: random_attitude(rng, ranges.max_tilt_deg),
             ugv,
             ugv_params: *ugv_params,
+            light: Light::default(),
         };
         let corners = marker_corners_ned_m(&ugv, ugv_params, camera.marker_side_m());
         let projected = corners.map(|c| camera.project(&scene, &c));
@@ -140,5 +141,6 @@ pub fn view_without_marker(
         attitude: random_attitude(rng, ranges.max_tilt_deg),
         ugv: UgvState::parked(5_000.0, 5_000.0, 0.0),
         ugv_params: *ugv_params,
+        light: Light::default(),
     }
 }
