@@ -46,3 +46,24 @@ def test_bad_scenarios_and_suites_are_refused_with_one_line(tmp_path):
         assert run.returncode == 1, run
         lines = run.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0], run.stderr
+    for scale in ["1,2", "2,2,0", "2,2,x"]:
+        run = subprocess.run([EVALUATE_BIN, "--controller", "pid", "--action-scale", scale, "--trials", "1"],
+                             capture_output=True, text=True, timeout=60)
+        assert run.returncode != 0, run
+        lines = run.stderr.strip().splitlines()
+        assert lines and "--action-scale" in lines[0], run.stderr
+
+
+def test_the_pid_baseline_flies_with_a_larger_action_scale():
+    # A UGV at 2-4.5 m/s outruns 2 m/s commands.
+    def pid(*extra):
+        run = subprocess.run([EVALUATE_BIN, "--controller", "pid", "--scenario", str(SUITE / "fast.toml"),
+                              "--trials", "1", "--seed", "5100", "--json", *extra],
+                             capture_output=True, text=True, timeout=900, check=True)
+        return json.loads(run.stdout)
+    slow, quick = pid(), pid("--action-scale", "5,5,1")
+    assert slow["successes"] == 0 and dict(slow["failures"]) == {"timeout": 1}, slow
+    # It stays nearer the UGV; it still loses the marker at these speeds (the suite's table).
+    assert quick["distance_error_m"]["total"] < 0.6 * slow["distance_error_m"]["total"], (quick, slow)
+    run = evaluate("--action-scale", "5,5,1", check=False)
+    assert run.returncode == 1 and "in its contract" in run.stderr, run.stderr

@@ -41,6 +41,10 @@ struct Cli {
     /// A built-in controller instead of a policy.
     #[arg(long, value_enum)]
     controller: Option<Controller>,
+    /// The PID baseline's velocity at a full command, N,E,D in m/s (default 2,2,1, the env's;
+    /// a policy's is in its contract). A UGV faster than 2 m/s needs more.
+    #[arg(long, value_delimiter = ',', num_args = 1)]
+    action_scale: Option<Vec<f32>>,
     /// The scenario: the test scenarios of paper 4.2, `a` (straight, 0.6 m/s) and `b` (curve,
     /// speed changes, wind), the curriculum's `basic`, `default`, `frontier`, or a scenario
     /// TOML file as sitl takes.
@@ -131,14 +135,28 @@ fn write_outputs(dir: &Path, trials: &[Trial], success_radius_m: f64) -> anyhow:
 
 /// Who flies the trials: the PID baseline or a policy file (checked and its contract read).
 enum Flyer {
-    Pid,
+    Pid { env: EnvParams },
     Policy { path: PathBuf, env: EnvParams },
 }
 
 impl Flyer {
     fn of(cli: &Cli) -> anyhow::Result<Self> {
         match (&cli.policy, cli.controller) {
-            (_, Some(Controller::Pid)) => Ok(Flyer::Pid),
+            (_, Some(Controller::Pid)) => {
+                let mut env = EnvParams::default();
+                if let Some(scale) = &cli.action_scale {
+                    env.action_scale_m_s = match scale[..] {
+                        [n, e, d] if [n, e, d].iter().all(|v| v.is_finite() && *v > 0.0) => {
+                            [n, e, d]
+                        }
+                        _ => bail!("--action-scale takes three speeds > 0, N,E,D in m/s"),
+                    };
+                }
+                Ok(Flyer::Pid { env })
+            }
+            (Some(_), None) if cli.action_scale.is_some() => {
+                bail!("--action-scale is the PID baseline's: a policy's is in its contract")
+            }
             (Some(path), None) => {
                 // Loaded once here to check it and read its contract; each thread loads its
                 // own. PolicyError's one line already names the file and the cause.
@@ -156,7 +174,7 @@ impl Flyer {
 
     fn name(&self) -> String {
         match self {
-            Flyer::Pid => "PID baseline".to_string(),
+            Flyer::Pid { .. } => "PID baseline".to_string(),
             Flyer::Policy { path, .. } => format!("policy {}", path.display()),
         }
     }
@@ -169,11 +187,10 @@ impl Flyer {
         tick: &(dyn Fn() + Sync),
     ) -> anyhow::Result<Vec<Trial>> {
         match self {
-            Flyer::Pid => {
-                let env = EnvParams::default();
+            Flyer::Pid { env } => {
                 let pid = PidParams::default();
-                let make = || Ok(PidPilot::new(pid.clone(), &env));
-                trials(cli, &env, scenario, &make, tick)
+                let make = || Ok(PidPilot::new(pid.clone(), env));
+                trials(cli, env, scenario, &make, tick)
             }
             Flyer::Policy { path, env } => {
                 let make = || {
