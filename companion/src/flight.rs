@@ -16,6 +16,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
+use image::GrayImage;
 use lvs::marker::MARKER_SIDE_M;
 use lvs::state::StateParams;
 use lvs::{DetectorParams, LandingVisionSystem, MarkerTemplate};
@@ -546,6 +547,39 @@ impl Flight {
         Ok(())
     }
 
+    /// Drops the frame that arrived while the flight waited on the autopilot (the take-off,
+    /// the switch to OFFBOARD), if any: it has aged in the queue, and the setpoint flown on it
+    /// would be that much late. The control takes the next frame instead.
+    fn drop_waiting_frame(&mut self) {
+        if matches!(self.camera, CameraSource::Dir(_)) {
+            // A replay's frames wait for no one: each is shown when due.
+            return;
+        }
+        if let Ok(Some(frame)) = self.camera.next_frame(Duration::ZERO) {
+            tracing::debug!(
+                seq = frame.sequence,
+                waited_us = frame.received_at.elapsed().as_micros() as u64,
+                "dropped a frame that waited through a blocking step"
+            );
+        }
+    }
+
+    /// Runs the pipeline once on `frame`, tracking and acquisition, and forgets it: the first
+    /// run of each allocates its buffers (and tract its plan's), which would otherwise land
+    /// in the first control period's latency.
+    fn warm_up(&mut self, frame: &GrayImage) {
+        let vehicle = self.link.telemetry().vehicle();
+        let start = Instant::now();
+        let _ = self.control.step(frame, &vehicle);
+        self.control.acquire(frame);
+        let _ = self.control.step(frame, &vehicle);
+        self.control.reset();
+        tracing::info!(
+            warm_up_us = start.elapsed().as_micros() as u64,
+            "preflight: pipeline warmed up"
+        );
+    }
+
     /// The preflight frame check: frames arrive, at the contract's size and at least at the
     /// configured fraction of the control rate.
     fn check_frames(&mut self) -> anyhow::Result<()> {
@@ -557,6 +591,7 @@ impl Flight {
             ))?
             .with_context(|| format!("no camera frames from {}", self.camera_spec))?;
         check_frame_size(&contract, first.image.dimensions()).map_err(anyhow::Error::msg)?;
+        self.warm_up(&first.image);
         if matches!(self.camera, CameraSource::Dir(_)) {
             // A replay is paced at the contract rate by construction; its first frame is the
             // pipeline's first.
@@ -686,6 +721,7 @@ impl Flight {
             Err(e) => return Ok(self.summary("link_lost", e.to_string(), self.autopilot_time_s())),
         }
         self.enter(Phase::WaitMarker);
+        self.drop_waiting_frame();
         let search_started_s = self.autopilot_time_s();
         let first = loop {
             if let Err(e) = self.link.check() {
@@ -715,6 +751,7 @@ impl Flight {
         }
         let started_s = self.autopilot_time_s();
         let mut supervisor = Supervisor::new(c.clone(), started_s);
+        self.drop_waiting_frame();
         self.enter(Phase::Landing);
         loop {
             if let Err(e) = self.link.check() {
