@@ -580,16 +580,19 @@ impl Flight {
         );
     }
 
+    /// The next frame, waiting as long as the preflight's frame check allows.
+    fn preflight_frame(&mut self) -> anyhow::Result<CameraFrame> {
+        let timeout = Duration::from_secs_f64(self.config.preflight_frames_s.max(2.0));
+        self.camera
+            .next_frame(timeout)?
+            .with_context(|| format!("no camera frames from {}", self.camera_spec))
+    }
+
     /// The preflight frame check: frames arrive, at the contract's size and at least at the
     /// configured fraction of the control rate.
     fn check_frames(&mut self) -> anyhow::Result<()> {
         let contract = self.control.contract().clone();
-        let first = self
-            .camera
-            .next_frame(Duration::from_secs_f64(
-                self.config.preflight_frames_s.max(2.0),
-            ))?
-            .with_context(|| format!("no camera frames from {}", self.camera_spec))?;
+        let first = self.preflight_frame()?;
         check_frame_size(&contract, first.image.dimensions()).map_err(anyhow::Error::msg)?;
         self.warm_up(&first.image);
         if matches!(self.camera, CameraSource::Dir(_)) {
@@ -598,6 +601,9 @@ impl Flight {
             self.cadence = Cadence::new(contract.control_rate_hz);
             return Ok(());
         }
+        // The rate is counted from a frame after the warm-up, which a slow computer may take
+        // a good part of the window for.
+        let first = self.preflight_frame()?;
         let (t0, mut last, mut n) = (first.timestamp_us, first.timestamp_us, 1u64);
         let window_us = (self.config.preflight_frames_s * 1e6) as u64;
         let wall_cap =
