@@ -3,7 +3,7 @@ companion with a policy over real UDP (as scripts/demo, one flight after the oth
 sitl's verdicts summarised as evaluate's Table 4 (success rate, landing distance), to compare
 with `evaluate` on the same scenario. Extra arguments after `--` go to sitl (e.g. faults).
 
-    scripts/closed_loop --scenario b --flights 20 [--first-seed 0] [--speed 2] [--policy FILE]
+    scripts/closed_loop --scenario b|FILE.toml --flights 20 [--first-seed 0] [--speed 2] [--policy FILE]
         [--out DIR] [--instance I] [-- --link-loss 0.1 --link-latency-ms 50]
 """
 
@@ -50,7 +50,8 @@ def fly(args, seed, out_dir):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scenario", choices=["a", "b"], default="a")
+    parser.add_argument("--scenario", default="a",
+                        help="a scenario sitl takes: a, b, basic, default, frontier or a scenario TOML file")
     parser.add_argument("--flights", type=int, default=10)
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--speed", type=float, default=1.0,

@@ -57,6 +57,7 @@ fn descent_scene(i: usize, ugv: &UgvParams) -> Scene {
             -altitude_m,
         ),
         attitude,
+        body_rates_frd_rad_s: Vector3::zeros(),
         ugv: UgvState::parked(0.0, 0.0, 0.3),
         ugv_params: *ugv,
         light: Light::default(),

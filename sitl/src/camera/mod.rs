@@ -184,6 +184,8 @@ pub struct Scene {
     pub camera_position_ned_m: Vector3<f64>,
     /// The UAV's attitude, body FRD to NED.
     pub attitude: UnitQuaternion<f64>,
+    /// The UAV's body rates about the FRD axes, rad/s (the motion blur's cause).
+    pub body_rates_frd_rad_s: Vector3<f64>,
     /// The UGV's pose.
     pub ugv: UgvState,
     /// The UGV's geometry, with the marker's place on the plate.
@@ -200,6 +202,9 @@ pub struct Light {
     /// Gaussian sensor noise the low light adds to the camera's own, gray levels (the two add
     /// in variance).
     pub noise_std: f64,
+    /// The exposure time the light asks of the camera, s (0: instantaneous). The UAV's body
+    /// rates move the image during it: motion blur.
+    pub exposure_s: f64,
 }
 
 impl Default for Light {
@@ -207,6 +212,7 @@ impl Default for Light {
         Self {
             gain: 1.0,
             noise_std: 0.0,
+            exposure_s: 0.0,
         }
     }
 }
@@ -217,11 +223,13 @@ impl Scene {
         Self {
             camera_position_ned_m: world.uav().position_ned_m,
             attitude: world.uav().attitude,
+            body_rates_frd_rad_s: world.uav().angular_velocity_frd_rad_s,
             ugv: *world.ugv(),
             ugv_params: *world.ugv_params(),
             light: Light {
                 gain: world.spec().light_gain,
                 noise_std: world.spec().sensor_noise_std,
+                exposure_s: world.spec().exposure_s,
             },
         }
     }
@@ -236,6 +244,7 @@ pub struct Camera {
     marker_side_m: f64,
     noise: sensor::Noise,
     blur_scratch: Vec<u32>,
+    motion_scratch: Vec<u8>,
 }
 
 type V3 = [f32; 3];
@@ -367,6 +376,7 @@ impl Camera {
             marker_side_m,
             noise: sensor::Noise::new(seed),
             blur_scratch: Vec::new(),
+            motion_scratch: Vec::new(),
         })
     }
 
@@ -413,6 +423,7 @@ impl Camera {
         for (v, row) in pixels.chunks_exact_mut(width).enumerate() {
             self.render_row(&setup, v, row, 0..width);
         }
+        self.blur_motion(scene, pixels);
         let p = &self.params;
         sensor::box_blur(
             pixels,
@@ -430,12 +441,40 @@ impl Camera {
         );
     }
 
+    /// The motion blur of the body rates during the exposure: the rotational flow of a
+    /// pinhole camera. With X = x/z, Y = y/z the body ray of a pixel (u = cx + f Y,
+    /// v = cy - f X), a world point seen from a body turning at w moves at
+    /// u' = f (w_x (1 + Y^2) - w_y X Y - w_z X) and v' = f (w_y (1 + X^2) - w_x X Y - w_z Y):
+    /// a roll shifts the image along u, a pitch along v, a yaw turns it about the centre, each
+    /// more towards the edges of a wide lens.
+    fn blur_motion(&mut self, scene: &Scene, pixels: &mut [u8]) {
+        let w = scene.body_rates_frd_rad_s * scene.light.exposure_s;
+        if w == Vector3::zeros() {
+            return;
+        }
+        let p = &self.params;
+        let f = p.focal_length_px();
+        let (cx, cy) = (0.5 * f64::from(p.width_px), 0.5 * f64::from(p.height_px));
+        let smear = |u: usize, v: usize| {
+            let big_y = (u as f64 + 0.5 - cx) / f;
+            let big_x = -(v as f64 + 0.5 - cy) / f;
+            (
+                f * (w.x * (1.0 + big_y * big_y) - w.y * big_x * big_y - w.z * big_x),
+                f * (w.y * (1.0 + big_x * big_x) - w.x * big_x * big_y - w.z * big_y),
+            )
+        };
+        let (width, height) = (p.width_px as usize, p.height_px as usize);
+        sensor::motion_blur(pixels, width, height, smear, &mut self.motion_scratch);
+    }
+
     /// Whether [`Camera::render_region`] can render part of the world's frame: each pixel
     /// then depends on the scene alone (no sensor noise, the camera's or the light's, whose
-    /// draws run row by row; no blur, which mixes neighbours).
+    /// draws run row by row; no blur, the optics' or the motion's, which mixes neighbours).
     pub fn renders_regions(&self, world: &World) -> bool {
+        let spec = world.spec();
         self.params.noise_std == 0.0
-            && world.spec().sensor_noise_std == 0.0
+            && spec.sensor_noise_std == 0.0
+            && spec.exposure_s == 0.0
             && self.params.blur_radius_px == 0
     }
 

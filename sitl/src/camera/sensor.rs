@@ -71,6 +71,48 @@ pub fn box_blur(
     }
 }
 
+/// Motion blur, in place: each pixel becomes the mean of the image along the segment from
+/// -(du, dv) / 2 to (du, dv) / 2 pixels around it, where `smear(x, y)` gives (du, dv), the
+/// image's motion at that pixel during the exposure; one whole-pixel sample per pixel of the
+/// segment's length (at most `MAX_SMEAR_PX`), edges clamped. A pixel that moves under half a
+/// pixel keeps its value. `scratch` is reused.
+pub fn motion_blur(
+    pixels: &mut [u8],
+    width: usize,
+    height: usize,
+    smear: impl Fn(usize, usize) -> (f64, f64),
+    scratch: &mut Vec<u8>,
+) {
+    scratch.clear();
+    scratch.extend_from_slice(pixels);
+    let at = |x: f64, y: f64| {
+        let x = (x.round() as isize).clamp(0, width as isize - 1) as usize;
+        let y = (y.round() as isize).clamp(0, height as isize - 1) as usize;
+        u32::from(scratch[y * width + x])
+    };
+    for y in 0..height {
+        for x in 0..width {
+            let (du, dv) = smear(x, y);
+            let length_px = du.abs().max(dv.abs()).min(MAX_SMEAR_PX);
+            if !(length_px >= 0.5) {
+                continue;
+            }
+            let taps = length_px.ceil() as usize + 1;
+            let sum: u32 = (0..taps)
+                .map(|k| {
+                    let t = k as f64 / (taps - 1) as f64 - 0.5;
+                    at(x as f64 + t * du, y as f64 + t * dv)
+                })
+                .sum();
+            let n = taps as u32;
+            pixels[y * width + x] = ((sum + n / 2) / n) as u8;
+        }
+    }
+}
+
+/// The longest smear [`motion_blur`] samples, pixels.
+pub const MAX_SMEAR_PX: f64 = 64.0;
+
 /// Multiplies every pixel by `gain`, adds `noise_std` gray levels of Gaussian noise (when
 /// positive), rounds and clamps to 0..=255, in place.
 pub fn expose(pixels: &mut [u8], width: usize, gain: f32, noise_std: f32, noise: &mut Noise) {
@@ -116,6 +158,42 @@ mod tests {
         let mut one = vec![9u8];
         box_blur(&mut one, 1, 1, 5, &mut scratch);
         assert_eq!(one, [9]);
+    }
+
+    #[test]
+    fn motion_blur_smears_a_dot_along_the_motion_only() {
+        let mut scratch = Vec::new();
+        let (w, h) = (9, 5);
+        let mut dot = vec![0u8; w * h];
+        dot[2 * w + 4] = 240;
+        let still = dot.clone();
+        motion_blur(&mut dot, w, h, |_, _| (0.4, 0.0), &mut scratch);
+        assert_eq!(dot, still, "under half a pixel: unchanged");
+        // 3 px along u: 4 taps, a quarter of the dot each, within 1.5 px (rounded to whole
+        // pixels) of it on its row.
+        motion_blur(&mut dot, w, h, |_, _| (3.0, 0.0), &mut scratch);
+        let row = &dot[2 * w..3 * w];
+        let lit: Vec<usize> = (0..w).filter(|&x| row[x] > 0).collect();
+        assert_eq!(lit.len(), 4, "{row:?}");
+        assert!(
+            lit.iter().all(|&x| (2..=6).contains(&x) && row[x] == 60),
+            "{row:?}"
+        );
+        assert!(dot[..2 * w].iter().chain(&dot[3 * w..]).all(|&v| v == 0));
+        let mut flat = vec![50u8; w * h];
+        motion_blur(&mut flat, w, h, |_, _| (-2.0, 3.0), &mut scratch);
+        assert!(flat.iter().all(|&v| v == 50));
+        // Only the pixels that move are blurred.
+        let mut half = still.clone();
+        motion_blur(
+            &mut half,
+            w,
+            h,
+            |x, _| if x < 4 { (0.0, 0.0) } else { (4.0, 0.0) },
+            &mut scratch,
+        );
+        assert_eq!(half[2 * w + 3], 0);
+        assert!(half[2 * w + 4] < 240 && half[2 * w + 4] > 0);
     }
 
     #[test]

@@ -26,6 +26,7 @@ fn scene_above_marker(height_m: f64, roll: f64, pitch: f64, yaw: f64) -> Scene {
     Scene {
         camera_position_ned_m: marker - Vector3::new(0.0, 0.0, height_m),
         attitude: UnitQuaternion::from_euler_angles(roll, pitch, yaw),
+        body_rates_frd_rad_s: Vector3::zeros(),
         ugv,
         ugv_params,
         light: Light::default(),
@@ -545,4 +546,68 @@ fn a_scenarios_dusk_darkens_the_frame_and_adds_its_noise_to_the_cameras() {
     );
     let std = std_from(&dusk, &dark);
     assert!((std - 5.0).abs() < 0.3, "{std}");
+}
+
+#[test]
+fn roll_and_pitch_during_the_exposure_blur_as_the_frames_of_the_turn_averaged() {
+    // The truth: the mean of sharp frames rendered at the attitudes the UAV turns through
+    // during the exposure. The camera's blur of one frame must be near it, the sharp frame not.
+    let exposure_s = 0.01;
+    let base = scene_above_marker(3.0, 0.05, -0.03, 0.4);
+    let mut camera = black_marker_camera(params(160, 120));
+    for rates in [
+        Vector3::new(10.0, 0.0, 0.0),
+        Vector3::new(0.0, -8.0, 0.0),
+        Vector3::new(6.0, 6.0, 0.0),
+    ] {
+        let blurred = render(
+            &mut camera,
+            &Scene {
+                body_rates_frd_rad_s: rates,
+                light: Light {
+                    exposure_s,
+                    ..Light::default()
+                },
+                ..base
+            },
+        );
+        let taps = 15;
+        let mut truth = vec![0.0f64; blurred.as_raw().len()];
+        for k in 0..taps {
+            let t_s = exposure_s * (k as f64 / (taps - 1) as f64 - 0.5);
+            let turned = Scene {
+                attitude: base.attitude * UnitQuaternion::from_scaled_axis(rates * t_s),
+                ..base
+            };
+            for (sum, &v) in truth.iter_mut().zip(render(&mut camera, &turned).as_raw()) {
+                *sum += f64::from(v) / taps as f64;
+            }
+        }
+        let error = |i: &GrayImage| {
+            i.as_raw()
+                .iter()
+                .zip(&truth)
+                .map(|(&v, t)| (f64::from(v) - t).abs())
+                .sum::<f64>()
+                / truth.len() as f64
+        };
+        let sharp = render(&mut camera, &base);
+        let (blur_error, sharp_error) = (error(&blurred), error(&sharp));
+        assert!(
+            blur_error < 0.5 * sharp_error,
+            "{rates:?}: blur {blur_error}, sharp {sharp_error}"
+        );
+    }
+    let still = Scene {
+        light: Light {
+            exposure_s,
+            ..Light::default()
+        },
+        ..base
+    };
+    assert_eq!(
+        render(&mut camera, &still),
+        render(&mut camera, &base),
+        "no rate, no blur"
+    );
 }

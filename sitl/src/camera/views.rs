@@ -105,6 +105,7 @@ pub fn view_with_marker(
         let scene = Scene {
             camera_position_ned_m,
             attitude: random_attitude(rng, ranges.max_tilt_deg),
+            body_rates_frd_rad_s: Vector3::zeros(),
             ugv,
             ugv_params: *ugv_params,
             light: Light::default(),
@@ -139,6 +140,7 @@ pub fn view_without_marker(
             -altitude_m,
         ),
         attitude: random_attitude(rng, ranges.max_tilt_deg),
+        body_rates_frd_rad_s: Vector3::zeros(),
         ugv: UgvState::parked(5_000.0, 5_000.0, 0.0),
         ugv_params: *ugv_params,
         light: Light::default(),

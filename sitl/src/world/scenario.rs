@@ -20,6 +20,9 @@ use super::wind::WindParams;
 /// The longest `setpoint_delay_s` a scenario may ask for, s.
 pub const MAX_SETPOINT_DELAY_S: f64 = 2.0;
 
+/// The longest `exposure_s` a scenario may ask for, s (a frame at 30 Hz lasts 33 ms).
+pub const MAX_EXPOSURE_S: f64 = 0.033;
+
 /// ChaCha stream of the scenario sampler, apart from the world's streams.
 const SAMPLER_STREAM: u64 = 0x5343_454e; // "SCEN"
 
@@ -133,6 +136,10 @@ pub struct Scenario {
     /// camera at dusk raises its gain, and its noise with it).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub sensor_noise_std: f64,
+    /// The camera's exposure time, s (absent: 0, instantaneous; at most
+    /// `MAX_EXPOSURE_S`): the UAV's roll and pitch during it blur the frame.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub exposure_s: f64,
 }
 
 fn is_zero(value: &f64) -> bool {
@@ -216,6 +223,7 @@ fn still() -> Scenario {
         setpoint_delay_s: 0.0,
         light_gain: 1.0,
         sensor_noise_std: 0.0,
+        exposure_s: 0.0,
     }
 }
 
@@ -429,6 +437,13 @@ impl Scenario {
         if !(noise.is_finite() && noise >= 0.0) {
             return invalid("sensor_noise_std", format!("{noise} must not be negative"));
         }
+        let exposure_s = self.exposure_s;
+        if !(exposure_s.is_finite() && (0.0..=MAX_EXPOSURE_S).contains(&exposure_s)) {
+            return invalid(
+                "exposure_s",
+                format!("{exposure_s} must be in [0, {MAX_EXPOSURE_S}] s"),
+            );
+        }
         let delay_s = self.setpoint_delay_s;
         if !(delay_s.is_finite() && (0.0..=MAX_SETPOINT_DELAY_S).contains(&delay_s)) {
             return invalid(
@@ -501,6 +516,7 @@ impl Scenario {
             setpoint_delay_s: self.setpoint_delay_s,
             light_gain: self.light_gain,
             sensor_noise_std: self.sensor_noise_std,
+            exposure_s: self.exposure_s,
         };
         // Drawn last, so that scenarios without it draw as before.
         if let Some(bearing) = self.ugv_start_bearing_rad {
@@ -566,6 +582,9 @@ pub struct EpisodeSpec {
     /// Sensor noise the light adds, gray levels.
     #[serde(default)]
     pub sensor_noise_std: f64,
+    /// The camera's exposure time, s.
+    #[serde(default)]
+    pub exposure_s: f64,
 }
 
 impl EpisodeSpec {
@@ -670,6 +689,8 @@ mod tests {
         assert_eq!(late, "`setpoint_delay_s`: 3 must be in [0, 2] s");
         let dark = error_of(|t| format!("{t}light_gain = 0.0\n"));
         assert_eq!(dark, "`light_gain`: 0 must be positive");
+        let long = error_of(|t| format!("{t}exposure_s = 0.5\n"));
+        assert_eq!(long, "`exposure_s`: 0.5 must be in [0, 0.033] s");
         let noise = error_of(|t| format!("{t}sensor_noise_std = -2.0\n"));
         assert_eq!(noise, "`sensor_noise_std`: -2 must not be negative");
         let bearing = error_of(|t| format!("{t}ugv_start_bearing_rad = [1.0, -1.0]\n"));
