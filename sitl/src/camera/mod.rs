@@ -29,7 +29,7 @@ use image::GrayImage;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use thiserror::Error;
 
-use crate::world::{UgvParams, UgvState, World};
+use crate::world::{EpisodeSpec, UgvParams, UgvState, World};
 use texture::{ClampMips, MipAtlas};
 
 pub use texture::{GROUND_TEXEL_M, GROUND_TEXTURE_PX};
@@ -207,6 +207,23 @@ pub struct Light {
     pub exposure_s: f64,
 }
 
+impl Light {
+    /// The light of `spec`.
+    pub fn of(spec: &EpisodeSpec) -> Self {
+        Self {
+            gain: spec.light_gain,
+            noise_std: spec.sensor_noise_std,
+            exposure_s: spec.exposure_s,
+        }
+    }
+
+    /// Whether each pixel under this light depends on the scene at that pixel alone: no noise
+    /// (drawn row by row), no exposure to smear neighbours into it.
+    fn is_pixelwise(&self) -> bool {
+        self.noise_std == 0.0 && self.exposure_s == 0.0
+    }
+}
+
 impl Default for Light {
     fn default() -> Self {
         Self {
@@ -226,11 +243,7 @@ impl Scene {
             body_rates_frd_rad_s: world.uav().angular_velocity_frd_rad_s,
             ugv: *world.ugv(),
             ugv_params: *world.ugv_params(),
-            light: Light {
-                gain: world.spec().light_gain,
-                noise_std: world.spec().sensor_noise_std,
-                exposure_s: world.spec().exposure_s,
-            },
+            light: Light::of(world.spec()),
         }
     }
 }
@@ -471,11 +484,9 @@ impl Camera {
     /// then depends on the scene alone (no sensor noise, the camera's or the light's, whose
     /// draws run row by row; no blur, the optics' or the motion's, which mixes neighbours).
     pub fn renders_regions(&self, world: &World) -> bool {
-        let spec = world.spec();
         self.params.noise_std == 0.0
-            && spec.sensor_noise_std == 0.0
-            && spec.exposure_s == 0.0
             && self.params.blur_radius_px == 0
+            && Light::of(world.spec()).is_pixelwise()
     }
 
     /// Renders the pixels `[x0, y0, x1, y1)` of the world's frame into `out` (of the camera's
