@@ -558,7 +558,7 @@ fn roll_and_pitch_during_the_exposure_blur_as_the_frames_of_the_turn_averaged() 
     for rates in [
         Vector3::new(10.0, 0.0, 0.0),
         Vector3::new(0.0, -8.0, 0.0),
-        Vector3::new(6.0, 6.0, 0.0),
+        Vector3::new(6.0, 6.0, 4.0),
     ] {
         let blurred = render(
             &mut camera,
