@@ -118,7 +118,7 @@ enum Views {
 
 /// Finds the marker in frames; owns ORB and every per-frame buffer, so that after the first
 /// frame of a size a detection allocates nothing.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct MarkerDetector {
     template: MarkerTemplate,
     params: DetectorParams,

@@ -159,7 +159,7 @@ struct Candidate {
 }
 
 /// The ORB extractor: parameters plus the reusable pyramid and scratch buffers.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct Orb {
     params: OrbParams,
     /// Keypoints per level, OpenCV's geometric split of `n_features`.

@@ -59,6 +59,7 @@ impl LvsOutput {
 
 /// The LVS with its per-flight memory (the previous detection, ghosting history, last state
 /// with the UGV).
+#[derive(Clone)]
 pub struct LandingVisionSystem {
     detector: MarkerDetector,
     params: StateParams,

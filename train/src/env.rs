@@ -215,6 +215,8 @@ pub enum EnvError {
     ControlRate(f64),
     #[error("camera: {0}")]
     Camera(#[from] CameraError),
+    #[error("cannot start the env threads: {0}")]
+    Threads(String),
     #[error("action scale {axis} = {value} m/s is not in (0, {limit}] (the PX4 limit {param})")]
     ActionScale {
         axis: &'static str,
@@ -347,7 +349,9 @@ pub struct Step {
     pub end: Option<EpisodeEnd>,
 }
 
-/// The environment; see the [module docs](self).
+/// The environment; see the [module docs](self). A clone is an independent env that shares
+/// the camera's read-only textures.
+#[derive(Clone)]
 pub struct LandingEnv {
     params: EnvParams,
     /// The contract of a policy trained here (no provenance): the action scaling.

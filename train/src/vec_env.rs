@@ -2,10 +2,14 @@
 //! batched step, in process): what training steps when it runs more than one env.
 //!
 //! Every env is a [`LandingEnv`] of the same parameters, reset and stepped on its own; a batch
-//! step hands env i action i and gathers the steps in env order. Which thread steps which env
-//! changes nothing: an env's episode depends on its spec, seed and actions alone, so a batch
-//! step gives what N single envs give, bit for bit (tested).
+//! step hands env i action i and gathers the steps in env order. The threads are a pool that
+//! lives as long as the `VecEnv` (spawning threads on every step costs more than it gains on
+//! this machine), and each takes the next env not yet stepped, so that a slow env (one that
+//! runs an acquisition) holds up no other. Which thread steps which env changes nothing: an
+//! env's episode depends on its spec, seed and actions alone, so a batch step gives what N
+//! single envs give, bit for bit (tested). The envs share one copy of the camera's textures.
 
+use rayon::prelude::*;
 use sitl::world::EpisodeSpec;
 
 use crate::env::{EnvError, EnvParams, LandingEnv, Step};
@@ -13,20 +17,29 @@ use crate::env::{EnvError, EnvParams, LandingEnv, Step};
 /// N envs and the threads that step them.
 pub struct VecEnv {
     envs: Vec<LandingEnv>,
-    threads: usize,
+    /// None: the envs are stepped in the caller's thread.
+    pool: Option<rayon::ThreadPool>,
 }
 
 impl VecEnv {
     /// `n` (>= 1) envs of `params`, stepped over `threads` threads (at least 1, at most `n`;
     /// 1 steps them in the caller's thread).
     pub fn new(params: &EnvParams, n: usize, threads: usize) -> Result<Self, EnvError> {
-        let envs = (0..n.max(1))
-            .map(|_| LandingEnv::new(params.clone()))
-            .collect::<Result<Vec<_>, _>>()?;
-        Ok(Self {
-            threads: threads.clamp(1, envs.len()),
-            envs,
-        })
+        // Clones: one copy of the camera's textures for the batch.
+        let first = LandingEnv::new(params.clone())?;
+        let envs = vec![first; n.max(1)];
+        let threads = threads.clamp(1, envs.len());
+        let pool = if threads == 1 {
+            None
+        } else {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(|i| format!("env-{i}"))
+                .build()
+                .map_err(|e| EnvError::Threads(e.to_string()))?;
+            Some(pool)
+        };
+        Ok(Self { envs, pool })
     }
 
     /// The number of envs.
@@ -61,37 +74,22 @@ impl VecEnv {
     /// If `actions` does not hold one action per env (a programming error).
     pub fn step(&mut self, actions: &[[f32; 3]]) -> Vec<Step> {
         assert_eq!(actions.len(), self.envs.len(), "one action per env");
-        if self.threads == 1 {
-            return self
-                .envs
+        let envs = &mut self.envs;
+        match &self.pool {
+            None => envs
                 .iter_mut()
                 .zip(actions)
                 .map(|(env, &a)| env.step(a))
-                .collect();
+                .collect(),
+            // One task per env (rayon keeps the order of a collect).
+            Some(pool) => pool.install(|| {
+                envs.par_iter_mut()
+                    .with_max_len(1)
+                    .zip(actions.par_iter())
+                    .map(|(env, &a)| env.step(a))
+                    .collect()
+            }),
         }
-        let per_thread = self.envs.len().div_ceil(self.threads);
-        std::thread::scope(|scope| {
-            let handles: Vec<_> = self
-                .envs
-                .chunks_mut(per_thread)
-                .zip(actions.chunks(per_thread))
-                .map(|(envs, actions)| {
-                    scope.spawn(move || {
-                        envs.iter_mut()
-                            .zip(actions)
-                            .map(|(env, &a)| env.step(a))
-                            .collect::<Vec<_>>()
-                    })
-                })
-                .collect();
-            handles
-                .into_iter()
-                .flat_map(|h| match h.join() {
-                    Ok(steps) => steps,
-                    Err(panic) => std::panic::resume_unwind(panic),
-                })
-                .collect()
-        })
     }
 }
 

@@ -38,7 +38,7 @@ pub(crate) struct Corner {
 }
 
 /// Reusable buffers of [`detect`].
-#[derive(Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub(crate) struct FastScratch {
     /// Scores of three consecutive rows (ring), 0 where no corner.
     scores: [Vec<u8>; 3],

@@ -21,7 +21,7 @@ const GAUSS_SIGMA_PX: f64 = 2.0;
 
 /// One axis of a bilinear resize: for each destination index the two source indices and the
 /// fixed-point weight of the second one.
-#[derive(Debug, Default)]
+#[derive(Clone, Debug, Default)]
 struct AxisMap {
     first: Vec<usize>,
     second: Vec<usize>,
@@ -60,7 +60,7 @@ impl AxisMap {
 }
 
 /// Reusable buffers of [`resize_bilinear`].
-#[derive(Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub(crate) struct ResizeScratch {
     x_map: AxisMap,
     y_map: AxisMap,
@@ -133,7 +133,7 @@ fn reflect_101(i: isize, len: usize) -> usize {
 }
 
 /// The Gaussian kernel and the reusable buffers of [`gaussian_blur`].
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub(crate) struct Blur {
     /// OpenCV's `getGaussianKernel(7, 2, CV_32F)`.
     kernel: [f32; 2 * GAUSS_RADIUS_PX + 1],

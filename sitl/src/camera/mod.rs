@@ -24,6 +24,7 @@ mod texture;
 pub mod views;
 
 use std::ops::Range;
+use std::sync::Arc;
 
 use image::GrayImage;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -252,8 +253,10 @@ impl Scene {
 #[derive(Debug, Clone)]
 pub struct Camera {
     params: CameraParams,
-    ground: MipAtlas,
-    marker: ClampMips,
+    /// The textures, shared by the clones of a camera (6 MB and 2 MB: read-only, and one copy
+    /// per env of a batch would not fit the caches).
+    ground: Arc<MipAtlas>,
+    marker: Arc<ClampMips>,
     marker_side_m: f64,
     noise: sensor::Noise,
     blur_scratch: Vec<u32>,
@@ -384,8 +387,11 @@ impl Camera {
         }
         Ok(Self {
             params,
-            ground: MipAtlas::new(texture::ground_texture(seed), GROUND_TEXTURE_PX),
-            marker: ClampMips::new(&marker),
+            ground: Arc::new(MipAtlas::new(
+                texture::ground_texture(seed),
+                GROUND_TEXTURE_PX,
+            )),
+            marker: Arc::new(ClampMips::new(&marker)),
             marker_side_m,
             noise: sensor::Noise::new(seed),
             blur_scratch: Vec::new(),

@@ -181,6 +181,7 @@ enum Support {
 }
 
 /// The whole simulated world for one episode.
+#[derive(Clone)]
 pub struct World {
     spec: EpisodeSpec,
     params: WorldParams,
