@@ -210,6 +210,7 @@ impl TrainConfig {
                     every: 50,
                     from: 500,
                     flights: 40,
+                    ..Selection::default()
                 },
                 sac: SacConfig {
                     actor_lr: 3e-4,
@@ -352,8 +353,14 @@ impl TrainConfig {
         if learns_from_demos && demos.demo_episodes == 0 {
             return bad("demos: bc_updates and bc_alpha need demo_episodes > 0");
         }
-        if self.selection.every > 0 && self.selection.flights < 2 {
-            return bad("selection: select_flights must be at least 2 (one basic, one frontier)");
+        if self.selection.every > 0 {
+            let scenarios = self.selection.scenarios.len();
+            if scenarios == 0 || self.selection.flights < scenarios {
+                return bad("selection: select_flights must be at least one per validation scenario");
+            }
+            self.selection
+                .validation_set()
+                .map_err(|e| RunError::Invalid(format!("selection: {e}")))?;
         }
         self.env.validate()?;
         Ok(())
@@ -548,7 +555,9 @@ impl Trial {
             Some(Selector::start(
                 &config.env,
                 config.env.contract(Default::default()),
-                selection.flights,
+                selection
+                    .validation_set()
+                    .map_err(|e| RunError::Invalid(format!("selection: {e}")))?,
                 stream(seed, STREAM_SELECTION).next_u64(),
             )?)
         } else {

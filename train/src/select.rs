@@ -1,8 +1,9 @@
 //! Keeping a trial's best policy: every `every` training episodes (from episode `from` on) the
 //! actor is exported, loaded by the policy runtime (the artifact that ships) and flown without
-//! exploration on a fixed validation set of the training tasks: `flights` flights, half from
-//! the `basic` task type, half from `frontier`, their seeds drawn once per trial from its own
-//! stream (not the seeds `evaluate` flies). The snapshot that lands most of them, the lowest
+//! exploration on a fixed validation set: `flights` flights shared evenly by the validation
+//! `scenarios` (by default the `basic` and `frontier` task types; any scenario `evaluate`
+//! takes), their seeds drawn once per trial from its own stream (not the seeds `evaluate`
+//! flies). The snapshot that lands most of them, the lowest
 //! mean landing distance breaking a tie and the later snapshot a second tie (the one trained
 //! longer), becomes the trial's policy instead of its last actor; the last actor is always a
 //! candidate.
@@ -16,7 +17,7 @@ use crate::evaluate::{fly_trial, EvaluateError, PolicyPilot};
 use policy::onnx::Mlp;
 use policy::Contract;
 use serde::{Deserialize, Serialize};
-use sitl::world::Scenario;
+use sitl::world::{Scenario, ScenarioError};
 use std::path::Path;
 use std::sync::mpsc;
 use std::thread::JoinHandle;
@@ -33,9 +34,14 @@ pub struct Selection {
     /// The first training episode to validate at (earlier actors are not candidates).
     #[arg(long = "select-from", default_value_t = 0)]
     pub from: usize,
-    /// Validation flights per snapshot, half `basic`, half `frontier` (at least 2).
+    /// Validation flights per snapshot, shared evenly by the validation scenarios (at least
+    /// one each).
     #[arg(long = "select-flights", default_value_t = 20)]
     pub flights: usize,
+    /// The scenarios the validation flights fly, comma-separated: task types, `a`, `b` or
+    /// scenario files, as `evaluate --scenario` takes them.
+    #[arg(long = "select-scenarios", value_delimiter = ',', default_values_t = Selection::default().scenarios)]
+    pub scenarios: Vec<String>,
 }
 
 impl Default for Selection {
@@ -44,11 +50,25 @@ impl Default for Selection {
             every: 0,
             from: 0,
             flights: 20,
+            scenarios: vec!["basic".into(), "frontier".into()],
         }
     }
 }
 
 impl Selection {
+    /// The validation scenarios, each with its flights (the later ones take the remainder).
+    pub fn validation_set(&self) -> Result<Vec<(Scenario, usize)>, ScenarioError> {
+        let n = self.scenarios.len();
+        self.scenarios
+            .iter()
+            .enumerate()
+            .map(|(k, name)| {
+                let flights = self.flights / n + usize::from(k >= n - self.flights % n);
+                Ok((Scenario::named_or_file(name)?, flights))
+            })
+            .collect()
+    }
+
     /// Whether the actor after `episodes_done` training episodes is validated.
     pub fn due(&self, episodes_done: usize) -> bool {
         self.every > 0 && episodes_done >= self.from && episodes_done % self.every == 0
@@ -99,21 +119,23 @@ pub struct Selector {
 }
 
 impl Selector {
-    /// Starts the thread that validates, with `flights` flights of `env`, the snapshots sent
-    /// to it; `seed` fixes the validation set. `contract` is the exported policy's.
+    /// Starts the thread that validates, with the flights of `set` (each scenario with its
+    /// number of flights) in `env`, the snapshots sent to it; `seed` fixes the validation
+    /// flights. `contract` is the exported policy's.
     pub fn start(
         env: &EnvParams,
         contract: Contract,
-        flights: usize,
+        set: Vec<(Scenario, usize)>,
         seed: u64,
     ) -> Result<Self, EvaluateError> {
         let mut env = LandingEnv::new(env.clone())?;
         let (snapshots, received) = mpsc::channel::<(usize, Mlp)>();
         let worker = std::thread::spawn(move || {
-            let set = [
-                (Scenario::basic(), flights / 2, seed),
-                (Scenario::frontier(), flights - flights / 2, seed ^ 0x5e1ec7),
-            ];
+            // Scenario k's flights from its own seeds.
+            let set: Vec<_> = (0u64..)
+                .zip(set)
+                .map(|(k, (scenario, n))| (scenario, n, seed ^ (0x5e1ec7 * k)))
+                .collect();
             let mut selected = Selected {
                 snapshots: Vec::new(),
                 best: None,
@@ -213,9 +235,37 @@ mod tests {
             every: 50,
             from: 100,
             flights: 4,
+            ..Selection::default()
         };
         let due: Vec<usize> = (1..=300).filter(|&e| s.due(e)).collect();
         assert_eq!(due, [100, 150, 200, 250, 300]);
         assert!(!(1..=300).any(|e| Selection::default().due(e)));
+    }
+
+    #[test]
+    fn the_flights_are_shared_by_the_validation_scenarios_the_later_taking_the_rest() {
+        let s = |flights, names: &[&str]| Selection {
+            flights,
+            scenarios: names.iter().map(|n| n.to_string()).collect(),
+            ..Selection::default()
+        };
+        let counts = |s: Selection| -> Vec<(String, usize)> {
+            let set = s.validation_set().expect("known scenarios");
+            set.into_iter().map(|(sc, n)| (sc.name, n)).collect()
+        };
+        // The default: as many basic as frontier flights, the odd one frontier.
+        assert_eq!(
+            counts(s(41, &["basic", "frontier"])),
+            [("basic".to_string(), 20), ("frontier".to_string(), 21)]
+        );
+        assert_eq!(
+            counts(s(40, &["basic", "frontier", "b"]))
+                .iter()
+                .map(|(_, n)| *n)
+                .collect::<Vec<_>>(),
+            [13, 13, 14]
+        );
+        let unknown = s(4, &["basic", "nowhere"]).validation_set();
+        assert!(unknown.is_err());
     }
 }

@@ -281,4 +281,8 @@ fn a_policy_selection_validates_snapshots_beside_training_and_exports_the_chosen
     config.selection.flights = 1;
     let err = Trial::new(&config, 0).err().unwrap().to_string();
     assert!(err.contains("select_flights"), "{err}");
+    config.selection.flights = 4;
+    config.selection.scenarios = vec!["basic".into(), "nowhere.toml".into()];
+    let err = Trial::new(&config, 0).err().unwrap().to_string();
+    assert!(err.starts_with("selection: ") && err.contains("nowhere.toml"), "{err}");
 }
