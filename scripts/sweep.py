@@ -179,6 +179,11 @@ def main(argv):
     args = parse(argv)
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
+    if args.address is None:
+        # A local Ray starts its workers at nice 15; any other work on the machine then starves
+        # the trainings, and their actors miss Ray's health checks and fail. The trainings are
+        # the work: give them the usual priority.
+        os.environ.setdefault("RAY_worker_niceness", "0")
     ray.init(address=args.address, include_dashboard=False, log_to_driver=False)
     train_bin = Path(args.train_bin).resolve()
     config = {"train_bin": str(train_bin), "evaluate_bin": str(train_bin.parent / "evaluate"),
