@@ -356,7 +356,9 @@ impl TrainConfig {
         if self.selection.every > 0 {
             let scenarios = self.selection.scenarios.len();
             if scenarios == 0 || self.selection.flights < scenarios {
-                return bad("selection: select_flights must be at least one per validation scenario");
+                return bad(
+                    "selection: select_flights must be at least one per validation scenario",
+                );
             }
             self.selection
                 .validation_set()

@@ -284,5 +284,8 @@ fn a_policy_selection_validates_snapshots_beside_training_and_exports_the_chosen
     config.selection.flights = 4;
     config.selection.scenarios = vec!["basic".into(), "nowhere.toml".into()];
     let err = Trial::new(&config, 0).err().unwrap().to_string();
-    assert!(err.starts_with("selection: ") && err.contains("nowhere.toml"), "{err}");
+    assert!(
+        err.starts_with("selection: ") && err.contains("nowhere.toml"),
+        "{err}"
+    );
 }
