@@ -137,7 +137,7 @@ pub struct Scenario {
     #[serde(default, skip_serializing_if = "is_zero")]
     pub sensor_noise_std: f64,
     /// The camera's exposure time, s (absent: 0, instantaneous; at most
-    /// `MAX_EXPOSURE_S`): the UAV's roll and pitch during it blur the frame.
+    /// `MAX_EXPOSURE_S`): the UAV's body rates (roll, pitch and yaw) during it blur the frame.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub exposure_s: f64,
 }
