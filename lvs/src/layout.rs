@@ -25,10 +25,26 @@ pub enum ObservationLayout {
     /// (NED m), the UGV's velocity (NED m/s), both 0 before the first sighting, and the time
     /// since the marker was last found (s, at most [`UNSEEN_CAP_S`]): 18 values.
     Lvs9Track,
+    /// `lvs9_alt_vel` of this frame, then of the frame before and of the one before that
+    /// (fields suffixed `_prev1`, `_prev2`): 39 values, a short memory from which the policy can
+    /// read how the marker moves across the 3x3 state. Until a flight has had three frames,
+    /// the missing ones repeat its first.
+    Lvs9AltVelHistory,
 }
 
+/// The values of `lvs9_alt_vel`.
+const ALT_VEL_LEN: usize = STATE_LEN + 4;
+
+/// Frames before this one that `lvs9_alt_vel_h3` carries.
+const HISTORY_FRAMES: usize = 2;
+
 impl ObservationLayout {
-    pub const ALL: [ObservationLayout; 3] = [Self::Lvs9, Self::Lvs9AltVel, Self::Lvs9Track];
+    pub const ALL: [ObservationLayout; 4] = [
+        Self::Lvs9,
+        Self::Lvs9AltVel,
+        Self::Lvs9Track,
+        Self::Lvs9AltVelHistory,
+    ];
 
     /// The name a policy file carries.
     pub fn name(self) -> &'static str {
@@ -36,6 +52,7 @@ impl ObservationLayout {
             Self::Lvs9 => "lvs9",
             Self::Lvs9AltVel => "lvs9_alt_vel",
             Self::Lvs9Track => "lvs9_track",
+            Self::Lvs9AltVelHistory => "lvs9_alt_vel_h3",
         }
     }
 
@@ -50,7 +67,7 @@ impl ObservationLayout {
 
     /// Names of the values, in order (with units where they have one).
     pub fn fields(self) -> &'static [&'static str] {
-        // Every layout is a prefix of the longest.
+        // Every layout but the history is a prefix of the track's.
         const LVS9_TRACK: [&str; STATE_LEN + 9] = [
             "lvs_0",
             "lvs_1",
@@ -71,10 +88,52 @@ impl ObservationLayout {
             "ugv_velocity_east_m_s",
             "marker_unseen_s",
         ];
+        const HISTORY: [&str; ALT_VEL_LEN * (1 + HISTORY_FRAMES)] = [
+            "lvs_0",
+            "lvs_1",
+            "lvs_2",
+            "lvs_3",
+            "lvs_4",
+            "lvs_5",
+            "lvs_6",
+            "lvs_7",
+            "lvs_8",
+            "range_m",
+            "velocity_north_m_s",
+            "velocity_east_m_s",
+            "velocity_down_m_s",
+            "lvs_0_prev1",
+            "lvs_1_prev1",
+            "lvs_2_prev1",
+            "lvs_3_prev1",
+            "lvs_4_prev1",
+            "lvs_5_prev1",
+            "lvs_6_prev1",
+            "lvs_7_prev1",
+            "lvs_8_prev1",
+            "range_m_prev1",
+            "velocity_north_m_s_prev1",
+            "velocity_east_m_s_prev1",
+            "velocity_down_m_s_prev1",
+            "lvs_0_prev2",
+            "lvs_1_prev2",
+            "lvs_2_prev2",
+            "lvs_3_prev2",
+            "lvs_4_prev2",
+            "lvs_5_prev2",
+            "lvs_6_prev2",
+            "lvs_7_prev2",
+            "lvs_8_prev2",
+            "range_m_prev2",
+            "velocity_north_m_s_prev2",
+            "velocity_east_m_s_prev2",
+            "velocity_down_m_s_prev2",
+        ];
         match self {
             Self::Lvs9 => &LVS9_TRACK[..STATE_LEN],
-            Self::Lvs9AltVel => &LVS9_TRACK[..STATE_LEN + 4],
+            Self::Lvs9AltVel => &LVS9_TRACK[..ALT_VEL_LEN],
             Self::Lvs9Track => &LVS9_TRACK,
+            Self::Lvs9AltVelHistory => &HISTORY,
         }
     }
 }
@@ -86,7 +145,7 @@ impl ObservationLayout {
     pub fn bounds(self) -> Vec<[f32; 2]> {
         self.fields()
             .iter()
-            .map(|field| match *field {
+            .map(|field| match field.split("_prev").next().unwrap_or(field) {
                 f if f.starts_with("lvs_") => [0.0, 1.0],
                 "range_m" => [0.0, RANGE_OUT_OF_RANGE_M],
                 "marker_unseen_s" => [0.0, UNSEEN_CAP_S],
@@ -96,12 +155,16 @@ impl ObservationLayout {
     }
 }
 
-/// Builds a layout's observations frame by frame: keeps the marker's track.
+/// Builds a layout's observations frame by frame: keeps the marker's track and the frames
+/// a history layout carries.
 #[derive(Clone, Debug)]
 pub struct Observer {
     layout: ObservationLayout,
     track: MarkerTrack,
     dt_s: f64,
+    /// The `lvs9_alt_vel` values of the frames before this one, the latest first (at most
+    /// `HISTORY_FRAMES`).
+    history: Vec<[f32; ALT_VEL_LEN]>,
 }
 
 impl Observer {
@@ -111,12 +174,14 @@ impl Observer {
             layout,
             track: MarkerTrack::new(TrackParams::default(), camera, dt_s),
             dt_s,
+            history: Vec::with_capacity(HISTORY_FRAMES + 1),
         }
     }
 
-    /// Forgets the flight (the track).
+    /// Forgets the flight (the track, the history).
     pub fn reset(&mut self) {
         self.track.reset();
+        self.history.clear();
     }
 
     /// The observation of this frame from the LVS's output and the vehicle's own sensors.
@@ -130,8 +195,10 @@ impl Observer {
         let v = vehicle.velocity_ned_m_s.map(|x| x as f32);
         out.push(vehicle.range_m.map_or(RANGE_OUT_OF_RANGE_M, |r| r as f32));
         out.extend_from_slice(v.as_slice());
-        if self.layout == ObservationLayout::Lvs9AltVel {
-            return;
+        match self.layout {
+            ObservationLayout::Lvs9AltVel => return,
+            ObservationLayout::Lvs9AltVelHistory => return self.append_history(out),
+            _ => {}
         }
         let (offset, ugv) = self.track.estimate().map_or(([0.0; 2], [0.0; 2]), |t| {
             (
@@ -150,6 +217,19 @@ impl Observer {
             (lvs.frames_since_detection as f32 * self.dt_s as f32).min(UNSEEN_CAP_S)
         };
         out.push(unseen_s);
+    }
+
+    /// Appends the frames before this one to `out`, which holds this frame's `lvs9_alt_vel`,
+    /// and remembers this frame.
+    fn append_history(&mut self, out: &mut Vec<f32>) {
+        let mut now = [0.0; ALT_VEL_LEN];
+        now.copy_from_slice(out);
+        for k in 0..HISTORY_FRAMES {
+            let frame = self.history.get(k).or(self.history.last()).unwrap_or(&now);
+            out.extend_from_slice(frame);
+        }
+        self.history.insert(0, now);
+        self.history.truncate(HISTORY_FRAMES);
     }
 }
 
@@ -193,6 +273,35 @@ mod tests {
         assert_eq!(ObservationLayout::Lvs9.n_values(), 9);
         assert_eq!(ObservationLayout::Lvs9Track.n_values(), 18);
         assert_eq!(ObservationLayout::from_name("lvs10"), None);
+    }
+
+    #[test]
+    fn the_history_layout_carries_the_two_frames_before_and_repeats_the_first_until_then() {
+        let mut observer = Observer::new(ObservationLayout::Lvs9AltVelHistory, camera(), 0.1);
+        let lvs = LvsOutput::lost_for(0);
+        let mut obs = Vec::new();
+        let mut observe = |north_m_s: f64, observer: &mut Observer| {
+            let vehicle = VehicleState {
+                attitude: UnitQuaternion::identity(),
+                velocity_ned_m_s: Vector3::new(north_m_s, 0.0, 0.0),
+                range_m: Some(3.0),
+            };
+            observer.observe(&lvs, &vehicle, &mut obs);
+            assert_eq!(obs.len(), 39);
+            // The north velocity of this frame, of the one before, of the one before that.
+            [obs[10], obs[10 + 13], obs[10 + 26]]
+        };
+        assert_eq!(observe(1.0, &mut observer), [1.0, 1.0, 1.0]);
+        assert_eq!(observe(2.0, &mut observer), [2.0, 1.0, 1.0]);
+        assert_eq!(observe(3.0, &mut observer), [3.0, 2.0, 1.0]);
+        assert_eq!(observe(4.0, &mut observer), [4.0, 3.0, 2.0]);
+        observer.reset();
+        assert_eq!(observe(5.0, &mut observer), [5.0, 5.0, 5.0], "a new flight");
+        let fields = ObservationLayout::Lvs9AltVelHistory.fields();
+        assert_eq!(fields[10 + 26], "velocity_north_m_s_prev2");
+        let bounds = ObservationLayout::Lvs9AltVelHistory.bounds();
+        assert_eq!(bounds[9 + 13], [0.0, RANGE_OUT_OF_RANGE_M]);
+        assert_eq!(bounds[8 + 26], [0.0, 1.0]);
     }
 
     #[test]

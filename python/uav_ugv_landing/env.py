@@ -61,7 +61,7 @@ class LandingEnv(gymnasium.Env):
         scenario: `a`, `b`, `basic`, `default`, `frontier` (default: the whole task
             distribution) or a scenario TOML file as `sitl --scenario` takes.
         preset: the `train` preset whose environment this is (`scratch`, `paper`, `fast`).
-        layout: the observation (`lvs9`, `lvs9_alt_vel`, `lvs9_track`).
+        layout: the observation (`lvs9`, `lvs9_alt_vel`, `lvs9_track`, `lvs9_alt_vel_h3`).
         camera: camera fields to change, e.g. {"width_px": 320, "height_px": 240, "fov_deg": 120}.
         max_episode_s: time limit after the UGV starts (a truncation).
         env: any other field of train's `[env]` section, as a dict.

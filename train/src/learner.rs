@@ -55,6 +55,13 @@ pub struct Schedule {
     /// preset trains in proportion to the data collected).
     #[arg(long, default_value_t = 0.0)]
     pub updates_per_step: f64,
+    /// Run the `updates_per_step` updates while the episode flies instead of at its end: the
+    /// updates owed for one batch step of the envs run on a second thread beside the next
+    /// batch step (paper: no). As many updates, less wall time on more than one core; the
+    /// actor acts with every update of the steps before, and a step's updates draw from the
+    /// replay buffer as it was before that step.
+    #[arg(long, default_value_t = false, action = clap::ArgAction::Set)]
+    pub updates_during_episode: bool,
     /// Environment steps at the start of a trial with uniformly random actions instead of the
     /// policy's (paper: none given; 0).
     #[arg(long, default_value_t = 0)]
@@ -94,6 +101,7 @@ impl Default for Schedule {
             iterations_per_episode: 10,
             updates_per_iteration: 5,
             updates_per_step: 0.0,
+            updates_during_episode: false,
             random_steps: 0,
             privileged_critic: false,
             normalize_observations: false,
@@ -108,8 +116,12 @@ impl Default for Schedule {
 impl Schedule {
     /// Gradient updates to run after an episode of `episode_steps` steps.
     pub fn updates_after_episode(&self, episode_steps: usize) -> usize {
-        self.iterations_per_episode * self.updates_per_iteration
-            + (self.updates_per_step * episode_steps as f64).round() as usize
+        let per_step = if self.updates_during_episode {
+            0
+        } else {
+            (self.updates_per_step * episode_steps as f64).round() as usize
+        };
+        self.iterations_per_episode * self.updates_per_iteration + per_step
     }
 }
 
@@ -118,10 +130,35 @@ impl Schedule {
 pub struct BurstLosses {
     /// Updates run.
     pub updates: usize,
+    /// Updates that moved the actor.
+    pub actor_updates: usize,
     /// Mean critic loss (NaN without updates).
     pub critic: f32,
     /// Mean actor loss over the updates that moved the actor (NaN without one).
     pub actor: f32,
+}
+
+impl BurstLosses {
+    /// The losses of this burst and `later` as of one burst.
+    pub fn merged(self, later: Self) -> Self {
+        let mean = |a: f32, n_a: usize, b: f32, n_b: usize| match (n_a, n_b) {
+            (0, 0) => f32::NAN,
+            (0, _) => b,
+            (_, 0) => a,
+            _ => ((a as f64 * n_a as f64 + b as f64 * n_b as f64) / (n_a + n_b) as f64) as f32,
+        };
+        Self {
+            updates: self.updates + later.updates,
+            actor_updates: self.actor_updates + later.actor_updates,
+            critic: mean(self.critic, self.updates, later.critic, later.updates),
+            actor: mean(
+                self.actor,
+                self.actor_updates,
+                later.actor,
+                later.actor_updates,
+            ),
+        }
+    }
 }
 
 /// The algorithm's learner.
@@ -279,6 +316,7 @@ impl Learner {
         };
         Ok(BurstLosses {
             updates: n,
+            actor_updates: n_actor,
             critic: mean(critic, n),
             actor: mean(actor, n_actor),
         })
@@ -464,5 +502,35 @@ mod tests {
             ..paper
         };
         assert_eq!(more.updates_after_episode(300), 200);
+        let during = Schedule {
+            updates_during_episode: true,
+            ..more
+        };
+        assert_eq!(
+            during.updates_after_episode(300),
+            50,
+            "the rest ran in flight"
+        );
+    }
+
+    #[test]
+    fn merged_losses_weigh_each_burst_by_its_updates() {
+        let a = BurstLosses {
+            updates: 3,
+            actor_updates: 1,
+            critic: 1.0,
+            actor: 4.0,
+        };
+        let b = BurstLosses {
+            updates: 1,
+            actor_updates: 0,
+            critic: 5.0,
+            actor: f32::NAN,
+        };
+        let m = a.merged(b);
+        assert_eq!((m.updates, m.actor_updates), (4, 1));
+        assert_eq!((m.critic, m.actor), (2.0, 4.0));
+        let none = BurstLosses::default().merged(BurstLosses::default());
+        assert!(none.critic.is_nan() && none.actor.is_nan());
     }
 }

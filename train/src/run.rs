@@ -21,7 +21,7 @@ use crate::env::{EnvError, EnvParams, LandingEnv, RewardParams, Step, PRIVILEGED
 use crate::evaluate::EvaluateError;
 use crate::evaluate::{PidPilot, Pilot};
 use crate::land_acl::{LandAcl, LandAclConfig, Proposal, Task, TaskType};
-use crate::learner::{Algo, Learner, Schedule};
+use crate::learner::{Algo, BurstLosses, Learner, Schedule};
 use crate::nets::ExportLayerError;
 use crate::replay::{NStep, ReplayBuffer};
 use crate::sac::SacConfig;
@@ -444,9 +444,10 @@ pub struct EpisodeRecord {
     pub steps: usize,
     /// DD's loss after learning this outcome (NaN without a curriculum).
     pub dd_loss: f32,
-    /// Mean critic loss of the updates after it (NaN for tests).
+    /// Mean critic loss of its updates: those after it and, with `updates_during_episode`,
+    /// those run in flight since the training episode before it ended (NaN for tests).
     pub critic_loss: f32,
-    /// Mean actor loss of the updates after it (NaN for tests or without an actor update).
+    /// Mean actor loss of the same updates (NaN for tests or without an actor update).
     pub actor_loss: f32,
     /// Task type after this episode (a passed test moves it on).
     pub task_type_after: TaskType,
@@ -513,6 +514,10 @@ pub struct Trial {
     pids: Vec<PidPilot>,
     demos_flown: bool,
     steps_done: usize,
+    /// Updates owed to the training steps flown, not yet run (`updates_during_episode`).
+    updates_owed: f64,
+    /// The losses of the updates run in flight since the last training episode ended.
+    in_flight_losses: BurstLosses,
     /// Training episodes started and ended.
     episodes_started: usize,
     episodes_done: usize,
@@ -586,6 +591,8 @@ impl Trial {
             demos: buffer(),
             demos_flown: false,
             steps_done: 0,
+            updates_owed: 0.0,
+            in_flight_losses: BurstLosses::default(),
             episodes_started: 0,
             episodes_done: 0,
             tests_to_start: 0,
@@ -754,6 +761,7 @@ impl Trial {
             let relabel = self.config.demos.relabel;
             let mut actions = Vec::with_capacity(self.slots.len());
             let mut labels = Vec::with_capacity(self.slots.len());
+            let mut training_steps = 0;
             for i in 0..self.slots.len() {
                 let Some(slot) = &mut self.slots[i] else {
                     // An idle env's step changes nothing.
@@ -780,11 +788,12 @@ impl Trial {
                 };
                 if explore {
                     self.steps_done += 1;
+                    training_steps += 1;
                 }
                 actions.push(action);
                 labels.push(label);
             }
-            let steps = self.envs.step(&actions);
+            let steps = self.step_envs(&actions, training_steps)?;
             for (i, (step, (action, label))) in steps
                 .into_iter()
                 .zip(actions.iter().zip(labels))
@@ -816,6 +825,42 @@ impl Trial {
                 return Ok(records);
             }
         }
+    }
+
+    /// One batch step of the envs with `actions`; beside it, on a second thread, the updates
+    /// owed for `training_steps` with `updates_during_episode`.
+    fn step_envs(
+        &mut self,
+        actions: &[[f32; 3]],
+        training_steps: usize,
+    ) -> Result<Vec<Step>, RunError> {
+        let schedule = &self.config.schedule;
+        if !schedule.updates_during_episode {
+            return Ok(self.envs.step(actions));
+        }
+        self.updates_owed += schedule.updates_per_step * training_steps as f64;
+        let updates = self.updates_owed.floor();
+        self.updates_owed -= updates;
+        let batch_size = schedule.batch_size;
+        let Self {
+            envs,
+            learner,
+            replay,
+            demos,
+            replay_rng,
+            config,
+            ..
+        } = self;
+        let bc = cloning(demos, config.demos.bc_alpha);
+        let (steps, losses) = std::thread::scope(|scope| {
+            let learning =
+                scope.spawn(|| learner.train(replay, bc, batch_size, updates as usize, replay_rng));
+            let steps = envs.step(actions);
+            (steps, learning.join())
+        });
+        let losses = losses.unwrap_or_else(|panic| std::panic::resume_unwind(panic))?;
+        self.in_flight_losses = self.in_flight_losses.merged(losses);
+        Ok(steps)
     }
 
     /// The end of `slot`'s episode: a training episode's updates and record, or a test
@@ -859,15 +904,14 @@ impl Trial {
             return Ok(records);
         }
         let updates = self.config.schedule.updates_after_episode(slot.steps);
-        let alpha = self.config.demos.bc_alpha;
-        let bc = (alpha > 0.0 && !self.demos.is_empty()).then_some((&self.demos, alpha));
         let losses = self.learner.train(
             &self.replay,
-            bc,
+            cloning(&self.demos, self.config.demos.bc_alpha),
             self.config.schedule.batch_size,
             updates,
             &mut self.replay_rng,
         )?;
+        let losses = std::mem::take(&mut self.in_flight_losses).merged(losses);
         if let Some(acl) = &mut self.acl {
             record.dd_loss = acl.record(&proposal.task, success)?;
         }
@@ -982,6 +1026,11 @@ impl Trial {
         }
         Ok(records)
     }
+}
+
+/// The demonstrations TD3+BC clones with weight `alpha`, if it clones any.
+fn cloning(demos: &ReplayBuffer, alpha: f64) -> Option<(&ReplayBuffer, f64)> {
+    (alpha > 0.0 && !demos.is_empty()).then_some((demos, alpha))
 }
 
 fn no_curriculum() -> RunError {

@@ -223,6 +223,22 @@ fn a_from_scratch_run_of_two_envs_repeats_bit_for_bit_on_any_number_of_threads()
 }
 
 #[test]
+fn updates_in_flight_move_the_actor_within_an_episode_and_repeat_bit_for_bit() {
+    let mut config = tiny_of("scratch", Algo::Td3, Curriculum::None);
+    config.env.layout = lvs::layout::ObservationLayout::Lvs9AltVelHistory;
+    config.schedule.random_steps = 0;
+    config.schedule.batch_size = 8;
+    let at_the_end = run(&config);
+    config.schedule.updates_during_episode = true;
+    let in_flight = run(&config);
+    assert_eq!(format!("{in_flight:?}"), format!("{:?}", run(&config)));
+    assert!(in_flight.iter().all(|r| r.critic_loss.is_finite()));
+    // The first episode starts with the same actor; updated in flight, it flies otherwise.
+    let first = |r: &[EpisodeRecord]| (r[0].episode_return, r[0].steps);
+    assert_ne!(first(&at_the_end), first(&in_flight));
+}
+
+#[test]
 fn a_reward_scale_changes_what_the_critics_learn_but_not_the_logged_returns() {
     let mut config = tiny_of("scratch", Algo::Td3, Curriculum::None);
     config.schedule.random_steps = 1_000; // both episodes fly the same warm-up actions
