@@ -2,10 +2,13 @@
 //! the policy's layout, the policy, and the action's scaling into a NED velocity — what training
 //! does in process, so the policy sees in flight what it saw in training. Then, once the
 //! setpoint is sent, the LVS's acquisition if the frame found nothing ([`ControlStep::acquire`]).
+//! With a calibrated lens ([`ControlStep::with_lens`]) each frame is first rectified to the
+//! pinhole of the policy's contract, the camera the LVS saw in training.
 
 use image::GrayImage;
 use lvs::layout::Observer;
-use lvs::track::{Pinhole, VehicleState};
+use lvs::lens::{Calibration, CalibrationError, Rectifier};
+use lvs::track::VehicleState;
 use lvs::{Detection, LandingVisionSystem, LvsOutput};
 
 use policy::{Contract, Policy, PolicyError};
@@ -26,22 +29,39 @@ pub struct ControlStep {
     observer: Observer,
     policy: Policy,
     observation: Vec<f32>,
+    /// The lens's rectifier and the last frame rectified (None: a pinhole camera).
+    lens: Option<(Rectifier, GrayImage)>,
 }
 
 impl ControlStep {
     pub fn new(lvs: LandingVisionSystem, policy: Policy) -> Self {
         let c = policy.contract();
-        let camera = Pinhole {
-            width_px: c.camera_width_px,
-            height_px: c.camera_height_px,
-            fov_deg: c.camera_fov_deg,
-        };
         Self {
             lvs,
-            observer: Observer::new(c.layout, camera, 1.0 / c.control_rate_hz),
+            observer: Observer::new(c.layout, c.pinhole(), 1.0 / c.control_rate_hz),
             observation: Vec::with_capacity(c.layout.n_values()),
             policy,
+            lens: None,
         }
+    }
+
+    /// The step for a camera with the lens of `calibration`: refused if its frames are not of
+    /// the contract's size or do not cover the contract's pinhole.
+    pub fn with_lens(self, calibration: &Calibration) -> Result<Self, CalibrationError> {
+        let target = self.policy.contract().pinhole();
+        let calibrated = (calibration.width_px, calibration.height_px);
+        if calibrated != (target.width_px, target.height_px) {
+            return Err(CalibrationError::Mismatch(format!(
+                "its {}x{} frames are not the {}x{} the policy was trained on",
+                calibrated.0, calibrated.1, target.width_px, target.height_px
+            )));
+        }
+        let rectifier = Rectifier::new(calibration, target)?;
+        let frame = GrayImage::new(target.width_px, target.height_px);
+        Ok(Self {
+            lens: Some((rectifier, frame)),
+            ..self
+        })
     }
 
     pub fn contract(&self) -> &Contract {
@@ -66,6 +86,13 @@ impl ControlStep {
 
     /// Runs the period on `frame` with what PX4 says of the vehicle now.
     pub fn step(&mut self, frame: &GrayImage, vehicle: &VehicleState) -> Step {
+        let frame = match &mut self.lens {
+            Some((rectifier, rectified)) => {
+                rectifier.rectify(frame, rectified);
+                &*rectified
+            }
+            None => frame,
+        };
         let lvs = self.lvs.process(frame);
         self.observer.observe(&lvs, vehicle, &mut self.observation);
         let action = self.policy.act(&self.observation);
@@ -84,6 +111,9 @@ impl ControlStep {
     /// the next step to track: run it after the step's setpoint is sent, before the next frame
     /// (see [`LandingVisionSystem::acquire`]).
     pub fn acquire(&mut self, frame: &GrayImage) -> Option<Detection> {
-        self.lvs.acquire(frame)
+        match &self.lens {
+            Some((_, rectified)) => self.lvs.acquire(rectified),
+            None => self.lvs.acquire(frame),
+        }
     }
 }

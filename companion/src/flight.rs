@@ -17,6 +17,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use image::GrayImage;
+use lvs::lens::Calibration;
 use lvs::marker::MARKER_SIDE_M;
 use lvs::state::StateParams;
 use lvs::{DetectorParams, LandingVisionSystem, MarkerTemplate};
@@ -54,9 +55,15 @@ pub struct FlyArgs {
     /// Physical side of the printed marker, metres.
     #[arg(long, default_value_t = MARKER_SIDE_M)]
     pub marker_side_m: f64,
-    /// The camera's horizontal field of view, degrees (checked against the policy's contract).
+    /// The camera's horizontal field of view, degrees (checked against the policy's contract;
+    /// not used with --camera-calibration).
     #[arg(long, default_value_t = 120.0)]
     pub camera_fov_deg: f64,
+    /// The camera's lens, an OpenCV / ROS camera_info YAML (plumb_bob or equidistant): every
+    /// frame is rectified to the policy's pinhole before the LVS. Refused if its image size is
+    /// not the policy's or its field of view does not cover the policy's pinhole.
+    #[arg(long, value_name = "FILE")]
+    pub camera_calibration: Option<PathBuf>,
     /// Thresholds from a TOML file (the fields of FlightConfig); flags below override it.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
@@ -352,15 +359,16 @@ pub fn check_frame_size(contract: &Contract, (w, h): (u32, u32)) -> Result<(), S
     Ok(())
 }
 
-/// Checks the policy's contract against the camera and marker the companion has.
+/// Checks the policy's contract against the camera and marker the companion has: the pinhole
+/// camera's field of view (None: a calibrated lens, checked by [`ControlStep::with_lens`]).
 pub fn check_contract(
     contract: &Contract,
-    camera_fov_deg: f64,
+    camera_fov_deg: Option<f64>,
     marker_side_m: f64,
 ) -> Result<(), String> {
-    if (contract.camera_fov_deg - camera_fov_deg).abs() > 0.5 {
+    if let Some(fov_deg) = camera_fov_deg.filter(|f| (contract.camera_fov_deg - f).abs() > 0.5) {
         return Err(format!(
-            "the policy was trained with a {} deg field of view, the camera has {camera_fov_deg} deg (--camera-fov-deg)",
+            "the policy was trained with a {} deg field of view, the camera has {fov_deg} deg (--camera-fov-deg)",
             contract.camera_fov_deg
         ));
     }
@@ -923,11 +931,23 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<Summary> {
     let policy = Policy::load(&args.policy).map_err(|e| anyhow::anyhow!("--policy: {e}"))?;
     let contract = policy.contract().clone();
     tracing::info!(?contract, "policy loaded");
-    check_contract(&contract, args.camera_fov_deg, args.marker_side_m)
+    let pinhole_fov_deg = args
+        .camera_calibration
+        .is_none()
+        .then_some(args.camera_fov_deg);
+    check_contract(&contract, pinhole_fov_deg, args.marker_side_m)
         .map_err(|e| anyhow::anyhow!("preflight: {e}"))?;
     let template = MarkerTemplate::load(&args.marker, args.marker_side_m)
         .map_err(|e| anyhow::anyhow!("--marker: {e}"))?;
     let lvs = LandingVisionSystem::new(template, DetectorParams::default(), StateParams::default());
+    let mut control = ControlStep::new(lvs, policy);
+    if let Some(path) = &args.camera_calibration {
+        let calibration =
+            Calibration::load(path).map_err(|e| anyhow::anyhow!("--camera-calibration: {e}"))?;
+        control = control
+            .with_lens(&calibration)
+            .map_err(|e| anyhow::anyhow!("--camera-calibration {}: {e}", path.display()))?;
+    }
     let address =
         MavlinkAddress::parse(&args.mavlink).map_err(|e| anyhow::anyhow!("--mavlink: {e}"))?;
     let signing_key = args.signing.key()?;
@@ -972,7 +992,7 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<Summary> {
         link: Arc::clone(&link),
         camera,
         camera_spec: args.camera.clone(),
-        control: ControlStep::new(lvs, policy),
+        control,
         log,
         phase,
         processed: 0,
@@ -1034,6 +1054,7 @@ mod tests {
             marker: PathBuf::new(),
             marker_side_m: MARKER_SIDE_M,
             camera_fov_deg: 120.0,
+            camera_calibration: None,
             config: Some(path.clone()),
             takeoff_alt_m: None,
             marker_lost_hold_s: Some(1.5),

@@ -10,6 +10,7 @@ pub mod detect;
 mod error;
 pub mod homography;
 pub mod layout;
+pub mod lens;
 pub mod marker;
 pub mod matching;
 pub mod orb;

@@ -17,10 +17,15 @@ pub mod keys {
     pub const CAMERA_WIDTH_PX: &str = "landing.camera_width_px";
     pub const CAMERA_HEIGHT_PX: &str = "landing.camera_height_px";
     pub const CAMERA_FOV_DEG: &str = "landing.camera_fov_deg";
+    pub const CAMERA_MODEL: &str = "landing.camera_model";
     pub const MARKER_SIDE_M: &str = "landing.marker_side_m";
     /// Prefix of every provenance entry (`provenance.algo`, `provenance.seed`, ...).
     pub const PROVENANCE_PREFIX: &str = "provenance.";
 }
+
+/// The lenses a policy can have been trained through: the ideal pinhole, or a calibrated lens
+/// (`lvs::lens::Distortion::name`) whose frames were rectified to it.
+pub const CAMERA_MODELS: [&str; 3] = ["pinhole", "plumb_bob", "equidistant"];
 
 /// What a policy file promises and assumes.
 #[derive(Debug, Clone, PartialEq)]
@@ -38,6 +43,10 @@ pub struct Contract {
     pub camera_height_px: u32,
     /// Camera horizontal field of view, degrees (`landing.camera_fov_deg`).
     pub camera_fov_deg: f64,
+    /// The lens of the frames it was trained on (`landing.camera_model`, one of
+    /// [`CAMERA_MODELS`]; a file without the key: `pinhole`). Whatever the lens, the LVS saw
+    /// its frames rectified to the pinhole above.
+    pub camera_model: String,
     /// Side of the printed marker, metres (`landing.marker_side_m`).
     pub marker_side_m: f64,
     /// How the policy was made: algo, seed, episodes, preset, command, git commit...
@@ -60,6 +69,7 @@ impl Contract {
             (keys::CAMERA_WIDTH_PX, self.camera_width_px.to_string()),
             (keys::CAMERA_HEIGHT_PX, self.camera_height_px.to_string()),
             (keys::CAMERA_FOV_DEG, self.camera_fov_deg.to_string()),
+            (keys::CAMERA_MODEL, self.camera_model.clone()),
             (keys::MARKER_SIDE_M, self.marker_side_m.to_string()),
         ]
         .into_iter()
@@ -145,6 +155,16 @@ impl Contract {
                 format!("{camera_fov_deg} must be < 180"),
             ));
         }
+        let camera_model = get(keys::CAMERA_MODEL).unwrap_or("pinhole").to_string();
+        if !CAMERA_MODELS.contains(&camera_model.as_str()) {
+            return Err(PolicyError::metadata(
+                keys::CAMERA_MODEL,
+                format!(
+                    "unknown camera model {camera_model:?} (known: {})",
+                    CAMERA_MODELS.join(", ")
+                ),
+            ));
+        }
         let provenance = entries
             .iter()
             .filter_map(|(k, v)| {
@@ -159,9 +179,20 @@ impl Contract {
             camera_width_px: pixels(keys::CAMERA_WIDTH_PX)?,
             camera_height_px: pixels(keys::CAMERA_HEIGHT_PX)?,
             camera_fov_deg,
+            camera_model,
             marker_side_m: positive(keys::MARKER_SIDE_M)?,
             provenance,
         })
+    }
+
+    /// The camera the LVS state was computed through: the pinhole of `camera_width_px`,
+    /// `camera_height_px` and `camera_fov_deg`.
+    pub fn pinhole(&self) -> lvs::track::Pinhole {
+        lvs::track::Pinhole {
+            width_px: self.camera_width_px,
+            height_px: self.camera_height_px,
+            fov_deg: self.camera_fov_deg,
+        }
     }
 
     /// The velocity command for an action: each component clamped to [-1, 1] (the tanh range)
@@ -193,6 +224,7 @@ mod tests {
             camera_width_px: 320,
             camera_height_px: 240,
             camera_fov_deg: 120.0,
+            camera_model: "equidistant".to_string(),
             marker_side_m: 0.6,
             provenance: BTreeMap::from([
                 ("algo".to_string(), "td3".to_string()),
@@ -224,10 +256,16 @@ mod tests {
     fn every_missing_or_bad_key_is_named() {
         let meta = contract().to_metadata();
         for key in meta.iter().map(|(k, _)| k.clone()) {
+            let without: Vec<_> = meta.iter().filter(|(k, _)| *k != key).cloned().collect();
+            if key == keys::CAMERA_MODEL {
+                // Files from before the key: trained on the pinhole.
+                let older = Contract::from_metadata(&without).unwrap();
+                assert_eq!(older.camera_model, "pinhole");
+                continue;
+            }
             if key.starts_with(keys::PROVENANCE_PREFIX) {
                 continue;
             }
-            let without: Vec<_> = meta.iter().filter(|(k, _)| *k != key).cloned().collect();
             match Contract::from_metadata(&without) {
                 Err(PolicyError::Metadata { key: k, reason, .. }) => {
                     assert_eq!(k, key);
@@ -247,6 +285,7 @@ mod tests {
             (keys::CAMERA_WIDTH_PX, "-320"),
             (keys::CAMERA_HEIGHT_PX, "0"),
             (keys::CAMERA_FOV_DEG, "180"),
+            (keys::CAMERA_MODEL, "fisheye"),
             (keys::MARKER_SIDE_M, "NaN"),
         ];
         for (key, value) in bad {

@@ -22,6 +22,7 @@ fn contract(layout: ObservationLayout) -> Contract {
         camera_width_px: 640,
         camera_height_px: 480,
         camera_fov_deg: 120.0,
+        camera_model: "pinhole".into(),
         marker_side_m: lvs::marker::MARKER_SIDE_M,
         provenance: BTreeMap::from([
             ("algo".into(), "random".into()),

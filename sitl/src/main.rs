@@ -83,6 +83,10 @@ struct Cli {
     /// The marker image on the UGV's plate (PNG or JPEG) [default: a built-in marker].
     #[arg(long, value_name = "FILE")]
     camera_marker: Option<PathBuf>,
+    /// Render through a real lens: an OpenCV / ROS camera_info YAML (plumb_bob or equidistant
+    /// distortion). Its image size replaces --camera-width and --camera-height.
+    #[arg(long, value_name = "FILE")]
+    camera_calibration: Option<PathBuf>,
     /// Also write every camera frame to DIR as frame_<sequence>.png (DIR is created).
     #[arg(long, value_name = "DIR")]
     save_frames: Option<PathBuf>,
@@ -153,6 +157,12 @@ fn camera_config(cli: &Cli) -> anyhow::Result<Option<CameraConfig>> {
         blur_radius_px: cli.camera_blur_px,
         exposure_gain: cli.camera_gain,
     };
+    if let Some(path) = &cli.camera_calibration {
+        let lens = lvs::lens::Calibration::load(path)?;
+        camera.params.width_px = lens.width_px;
+        camera.params.height_px = lens.height_px;
+        camera.lens = Some(lens);
+    }
     camera.params.validate().context("camera")?;
     camera.fragment_bytes = cli.camera_fragment_bytes;
     camera.marker = cli.camera_marker.clone();

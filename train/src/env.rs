@@ -14,9 +14,12 @@
 //! Same spec, seed and actions give the same observations and rewards, bit for bit.
 
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use image::GrayImage;
 use lvs::layout::{ObservationLayout, Observer};
+use lvs::lens::{Calibration, CalibrationError, Rectifier};
 use lvs::state::{StateParams, STATE_LEN};
 use lvs::track::VehicleState;
 use lvs::{DetectorParams, LandingVisionSystem, LvsOutput, MarkerTemplate};
@@ -168,6 +171,43 @@ pub struct EnvParams {
     /// observations with and without this; it saves the acquisitions of a UAV that has lost
     /// the UGV, the most expensive frames of early training.
     pub skip_blind_acquisitions: bool,
+    /// A real lens (default none: the ideal pinhole of `camera`): an OpenCV / ROS
+    /// `camera_info` YAML of `camera`'s image size whose field of view covers `camera`'s
+    /// pinhole. The camera renders through it and every frame is rectified to `camera`'s
+    /// pinhole before the LVS, as the companion does with `--camera-calibration`; the frames
+    /// are whole (no `partial_frames`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera_calibration: Option<LensFile>,
+}
+
+/// A calibration file named in the parameters, read when they are: (de)serialised as its path.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LensFile {
+    pub path: PathBuf,
+    pub calibration: Calibration,
+}
+
+impl LensFile {
+    /// Reads the calibration at `path`.
+    pub fn load(path: &Path) -> Result<Self, CalibrationError> {
+        Ok(Self {
+            path: path.to_path_buf(),
+            calibration: Calibration::load(path)?,
+        })
+    }
+}
+
+impl Serialize for LensFile {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        self.path.serialize(s)
+    }
+}
+
+impl<'de> Deserialize<'de> for LensFile {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let path = PathBuf::deserialize(d)?;
+        Self::load(&path).map_err(serde::de::Error::custom)
+    }
 }
 
 impl Default for EnvParams {
@@ -183,11 +223,12 @@ impl Default for EnvParams {
             camera_seed: 0,
             partial_frames: true,
             skip_blind_acquisitions: true,
+            camera_calibration: None,
         }
     }
 }
 
-/// Serde for a layout as its name (`lvs9`, `lvs9_alt_vel`, `lvs9_track`).
+/// Serde for a layout as its name (`lvs9`, `lvs9_alt_vel`, `lvs9_track`, `lvs9_alt_vel_h3`).
 mod layout_name {
     use lvs::layout::ObservationLayout;
     use serde::{de::Error, Deserialize, Deserializer, Serializer};
@@ -235,6 +276,8 @@ pub enum EnvError {
     MarkerSide(f64),
     #[error("marker template: {0}")]
     Marker(#[from] lvs::LvsError),
+    #[error("{0}")]
+    Lens(#[from] CalibrationError),
 }
 
 fn physics_rate_hz() -> f64 {
@@ -304,6 +347,11 @@ impl EnvParams {
             camera_width_px: self.camera.width_px,
             camera_height_px: self.camera.height_px,
             camera_fov_deg: self.camera.fov_deg,
+            camera_model: self
+                .camera_calibration
+                .as_ref()
+                .map_or("pinhole", |l| l.calibration.distortion.name())
+                .to_string(),
             marker_side_m: lvs::marker::MARKER_SIDE_M,
             provenance,
         }
@@ -364,7 +412,10 @@ pub struct LandingEnv {
     lvs: LandingVisionSystem,
     observer: Observer,
     world: World,
+    /// The frame the LVS reads (rectified, with a lens).
     frame: GrayImage,
+    /// With a lens: its rectifier (shared by clones) and the frame as the lens renders it.
+    lens: Option<(Arc<Rectifier>, GrayImage)>,
     /// Whether every pixel of `frame` is rendered (see `EnvParams::partial_frames`).
     frame_complete: bool,
     lvs_output: LvsOutput,
@@ -380,12 +431,27 @@ impl LandingEnv {
     pub fn new(params: EnvParams) -> Result<LandingEnv, EnvError> {
         params.validate()?;
         let marker = lvs::marker::generate(MARKER_IMAGE_PX);
-        let camera = Camera::new(
+        let mut camera = Camera::new(
             params.camera,
             marker.clone(),
             lvs::marker::MARKER_SIDE_M,
             params.camera_seed,
         )?;
+        let mut lens = None;
+        if let Some(file) = &params.camera_calibration {
+            camera = camera.with_lens(file.calibration)?;
+            let rectifier = Rectifier::new(&file.calibration, params.camera.pinhole()).map_err(
+                |e| match e {
+                    CalibrationError::Mismatch(m) => CalibrationError::Invalid {
+                        path: file.path.clone(),
+                        reason: m,
+                    },
+                    other => other,
+                },
+            )?;
+            let raw = GrayImage::new(params.camera.width_px, params.camera.height_px);
+            lens = Some((Arc::new(rectifier), raw));
+        }
         let template = MarkerTemplate::from_image(&marker, lvs::marker::MARKER_SIDE_M)?;
         let lvs =
             LandingVisionSystem::new(template, DetectorParams::default(), StateParams::default());
@@ -404,6 +470,7 @@ impl LandingEnv {
                 params.control_dt_s(),
             ),
             frame: GrayImage::new(params.camera.width_px, params.camera.height_px),
+            lens,
             frame_complete: false,
             lvs_output: LvsOutput {
                 state: [0.0; STATE_LEN],
@@ -475,7 +542,7 @@ impl LandingEnv {
         let (w, h) = self.frame.dimensions();
         let partial = self.params.partial_frames && self.camera.renders_regions(&self.world);
         if !partial {
-            self.camera.render(&self.world, &mut self.frame);
+            self.render_frame();
         } else if let Some(region) = self.lvs.region_to_process(w, h) {
             self.camera
                 .render_region(&self.world, &mut self.frame, region);
@@ -618,8 +685,19 @@ impl LandingEnv {
     /// Renders the rest of a partially rendered frame.
     fn complete_frame(&mut self) {
         if !self.frame_complete {
-            self.camera.render(&self.world, &mut self.frame);
+            self.render_frame();
             self.frame_complete = true;
+        }
+    }
+
+    /// Renders the whole frame the LVS reads: the camera's, rectified if it has a lens.
+    fn render_frame(&mut self) {
+        match &mut self.lens {
+            Some((rectifier, raw)) => {
+                self.camera.render(&self.world, raw);
+                rectifier.rectify(raw, &mut self.frame);
+            }
+            None => self.camera.render(&self.world, &mut self.frame),
         }
     }
 }
@@ -1062,5 +1140,48 @@ mod tests {
         assert_eq!(toml::from_str::<EnvParams>(&text).expect("parses"), params);
         let unknown = toml::from_str::<EnvParams>("layout = \"lvs10\"");
         assert!(unknown.is_err());
+    }
+
+    /// A shipped calibration (`cameras/`).
+    fn camera(name: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../cameras")
+            .join(name)
+    }
+
+    #[test]
+    fn a_lens_is_read_with_the_parameters_rectified_for_the_lvs_and_named_in_the_contract() {
+        let path = camera("fisheye-150.yaml");
+        let text = format!("camera_calibration = {:?}", path.display().to_string());
+        let params: EnvParams = toml::from_str(&text).expect("reads the calibration");
+        let written = toml::to_string(&params).unwrap();
+        assert!(written.contains(&text), "the path, as given: {written}");
+        assert_eq!(toml::from_str::<EnvParams>(&written).unwrap(), params);
+        assert_eq!(params.contract(BTreeMap::new()).camera_model, "equidistant");
+        assert_eq!(
+            EnvParams::default().contract(BTreeMap::new()).camera_model,
+            "pinhole"
+        );
+        let mut env = LandingEnv::new(params.clone()).expect("the lens covers the pinhole");
+        // Chasing the UGV of scenario a, the rectified frames show the marker.
+        env.reset(&spec("a", 1), 1);
+        let steps = run(&mut env, chase_action);
+        assert!(
+            steps
+                .iter()
+                .any(|s| s.obs.iter().take(STATE_LEN).any(|&v| v > 0.0)),
+            "the LVS state lights up"
+        );
+        let missing = toml::from_str::<EnvParams>("camera_calibration = \"/nope.yaml\"");
+        assert!(missing
+            .unwrap_err()
+            .to_string()
+            .contains("/nope.yaml: cannot read"));
+        let narrow = EnvParams {
+            camera_calibration: Some(LensFile::load(&camera("fisheye-120.yaml")).unwrap()),
+            ..params
+        };
+        let err = LandingEnv::new(narrow).err().expect("refused").to_string();
+        assert!(err.contains("fisheye-120.yaml: its 640x480 image"), "{err}");
     }
 }

@@ -11,6 +11,11 @@
 //! and the principal point is the image centre (width / 2, height / 2). Pixels are square; the
 //! focal length is `width / 2 / tan(fov / 2)`.
 //!
+//! A real lens ([`Camera::with_lens`], an OpenCV / ROS calibration: [`lvs::lens`]) replaces the
+//! pinhole: every pixel's ray comes from a table built once from the calibration, and the
+//! frame is rendered ray by ray (no spans, no partial frames), with the lens's own projection
+//! in [`Camera::project`]. The motion blur keeps the pinhole's flow at the lens's focal length.
+//!
 //! Speed: the ray of pixel (u, v) is linear in u and v, so each row walks it incrementally; a
 //! ray is intersected with the UGV's box (and its shadow tested) only inside the projected
 //! bounding rectangle of the box and its shadow, and otherwise with the ground plane. Along a
@@ -31,6 +36,7 @@ use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use thiserror::Error;
 
 use crate::world::{EpisodeSpec, UgvParams, UgvState, World};
+use lvs::lens::Calibration;
 use texture::{ClampMips, MipAtlas};
 
 pub use texture::{GROUND_TEXEL_M, GROUND_TEXTURE_PX};
@@ -133,6 +139,13 @@ pub enum CameraError {
     EmptyMarker,
     #[error("marker side {0} m is not a positive number")]
     MarkerSide(f64),
+    #[error(
+        "the lens's calibration is for {calibrated_px:?} px frames, the camera makes {camera_px:?}"
+    )]
+    LensSize {
+        calibrated_px: (u32, u32),
+        camera_px: (u32, u32),
+    },
 }
 
 impl CameraParams {
@@ -261,6 +274,25 @@ pub struct Camera {
     noise: sensor::Noise,
     blur_scratch: Vec<u32>,
     motion_scratch: Vec<u8>,
+    /// A real lens instead of the pinhole (shared by clones: its table is read-only).
+    lens: Option<Arc<Lens>>,
+}
+
+/// A real lens: its calibration and every pixel's ray.
+#[derive(Debug)]
+struct Lens {
+    calibration: Calibration,
+    /// The body-frame ray of each pixel centre, row by row, scaled so that the pinhole's
+    /// footprint formula (`ground_point`) gives the pixel's own: the unit ray divided by the
+    /// focal length times the pixel's angular size.
+    rays_body: Vec<V3>,
+}
+
+impl Lens {
+    /// The lens's focal length, pixels (the footprint's scale, the motion blur's).
+    fn focal_length_px(&self) -> f64 {
+        self.calibration.fx_px
+    }
 }
 
 type V3 = [f32; 3];
@@ -323,6 +355,10 @@ struct FrameSetup {
     tyre: [u8; 4],
     /// Unit vector toward the sun in the UGV's frame.
     toward_sun_ugv: V3,
+    /// The attitude's rotation, body to NED, by rows (for a lens's rays).
+    body_to_ned: [V3; 3],
+    /// NED to the UGV's frame: the cosine and sine of its heading.
+    ugv_cos_sin: (f32, f32),
     /// Brightness of the ground in the UGV's shadow relative to the sunlit ground, x 256.
     shadow_256: u32,
 }
@@ -396,7 +432,53 @@ impl Camera {
             noise: sensor::Noise::new(seed),
             blur_scratch: Vec::new(),
             motion_scratch: Vec::new(),
+            lens: None,
         })
+    }
+
+    /// The camera rendering through a real lens: `calibration`'s image size must be the
+    /// camera's; its field of view replaces `fov_deg`.
+    pub fn with_lens(self, calibration: Calibration) -> Result<Self, CameraError> {
+        let (w, h) = (self.params.width_px, self.params.height_px);
+        if (calibration.width_px, calibration.height_px) != (w, h) {
+            return Err(CameraError::LensSize {
+                calibrated_px: (calibration.width_px, calibration.height_px),
+                camera_px: (w, h),
+            });
+        }
+        let f = calibration.fx_px;
+        let mut rays_body = Vec::with_capacity((w * h) as usize);
+        for v in 0..h {
+            for u in 0..w {
+                let (u, v) = (f64::from(u), f64::from(v));
+                let ray = calibration.unproject([u, v]);
+                let size = ray
+                    .angle(&calibration.unproject([u + 1.0, v]))
+                    .max(ray.angle(&calibration.unproject([u, v + 1.0])));
+                // Camera frame (right, down, axis) to body (forward, right, down).
+                let body = Vector3::new(-ray.y, ray.x, ray.z) / (f * size);
+                rays_body.push(v3(&body));
+            }
+        }
+        Ok(Self {
+            lens: Some(Arc::new(Lens {
+                calibration,
+                rays_body,
+            })),
+            ..self
+        })
+    }
+
+    /// The calibration of the camera's lens, if it has one.
+    pub fn lens(&self) -> Option<&Calibration> {
+        self.lens.as_deref().map(|l| &l.calibration)
+    }
+
+    /// The focal length the frame is rendered at, pixels: the lens's or the pinhole's.
+    fn focal_length_px(&self) -> f64 {
+        self.lens
+            .as_deref()
+            .map_or(self.params.focal_length_px(), Lens::focal_length_px)
     }
 
     /// Side of the marker on the plate, m.
@@ -420,6 +502,12 @@ impl Camera {
         let body = scene
             .attitude
             .inverse_transform_vector(&(point_ned_m - scene.camera_position_ned_m));
+        if let Some(lens) = &self.lens {
+            let [u, v] = lens
+                .calibration
+                .project(&Vector3::new(body.y, -body.x, body.z))?;
+            return Some((u + 0.5, v + 0.5));
+        }
         if body.z <= 1e-9 {
             return None;
         }
@@ -439,8 +527,14 @@ impl Camera {
         let setup = self.setup(scene);
         let width = w as usize;
         let pixels: &mut [u8] = out;
-        for (v, row) in pixels.chunks_exact_mut(width).enumerate() {
-            self.render_row(&setup, v, row, 0..width);
+        if let Some(lens) = &self.lens {
+            for (p, ray) in pixels.iter_mut().zip(&lens.rays_body) {
+                *p = self.lens_pixel(&setup, ray);
+            }
+        } else {
+            for (v, row) in pixels.chunks_exact_mut(width).enumerate() {
+                self.render_row(&setup, v, row, 0..width);
+            }
         }
         self.blur_motion(scene, pixels);
         let p = &self.params;
@@ -472,7 +566,7 @@ impl Camera {
             return;
         }
         let p = &self.params;
-        let f = p.focal_length_px();
+        let f = self.focal_length_px();
         let (cx, cy) = (0.5 * f64::from(p.width_px), 0.5 * f64::from(p.height_px));
         let smear = |u: usize, v: usize| {
             let big_y = (u as f64 + 0.5 - cx) / f;
@@ -490,7 +584,8 @@ impl Camera {
     /// then depends on the scene alone (no sensor noise, the camera's or the light's, whose
     /// draws run row by row; no blur, the optics' or the motion's, which mixes neighbours).
     pub fn renders_regions(&self, world: &World) -> bool {
-        self.params.noise_std == 0.0
+        self.lens.is_none()
+            && self.params.noise_std == 0.0
             && self.params.blur_radius_px == 0
             && Light::of(world.spec()).is_pixelwise()
     }
@@ -523,7 +618,7 @@ impl Camera {
     fn setup(&self, scene: &Scene) -> FrameSetup {
         let p = &self.params;
         let (w, h) = (f64::from(p.width_px), f64::from(p.height_px));
-        let f = p.focal_length_px();
+        let f = self.focal_length_px();
         let r: Matrix3<f64> = *scene.attitude.to_rotation_matrix().matrix();
         // Body ray of pixel centre (x, y): ((cy - y) / f, (x - cx) / f, 1).
         let ray_du_body = Vector3::new(0.0, 1.0 / f, 0.0);
@@ -640,6 +735,8 @@ impl Camera {
             body: normals.map(|n| shade(n, BODY_GRAY)),
             tyre: normals.map(|n| shade(n, TYRE_GRAY)),
             toward_sun_ugv: v3(&to_ugv(&sun)),
+            body_to_ned: [0, 1, 2].map(|i| v3(&r.row(i).transpose())),
+            ugv_cos_sin: (cos as f32, sin as f32),
             shadow_256: (256.0 * AMBIENT / (AMBIENT + (1.0 - AMBIENT) * -sun.z)).round() as u32,
         }
     }
@@ -661,18 +758,35 @@ impl Camera {
         for (u, p) in row.iter_mut().enumerate().take(end).skip(first) {
             let uf = u as f32;
             let e = along(&ugv_row, &s.ugv_du, uf);
-            *p = match self.ugv_gray(s, &e) {
-                Some(gray) => gray,
-                None => match self.ground_point(s, &along(&ray_row, &s.ray_du, uf)) {
-                    Some(g) if self.in_ugv_shadow(s, &e) => {
-                        ((u32::from(self.ground_texel(s, &g)) * s.shadow_256 + 128) >> 8) as u8
-                    }
-                    Some(g) => self.ground_texel(s, &g),
-                    None => SKY_GRAY,
-                },
-            };
+            *p = self.gray_along(s, &along(&ray_row, &s.ray_du, uf), &e);
         }
         self.ground_span(s, &ray_row, u1, &mut row[u1..], &columns);
+    }
+
+    /// The gray along NED ray `d`, `e` in the UGV's frame: the UGV, or the ground (in its
+    /// shadow or not), or the sky.
+    #[inline(always)]
+    fn gray_along(&self, s: &FrameSetup, d: &V3, e: &V3) -> u8 {
+        match self.ugv_gray(s, e) {
+            Some(gray) => gray,
+            None => match self.ground_point(s, d) {
+                Some(g) if self.in_ugv_shadow(s, e) => {
+                    ((u32::from(self.ground_texel(s, &g)) * s.shadow_256 + 128) >> 8) as u8
+                }
+                Some(g) => self.ground_texel(s, &g),
+                None => SKY_GRAY,
+            },
+        }
+    }
+
+    /// The gray of the lens's pixel whose body-frame ray is `ray`.
+    #[inline(always)]
+    fn lens_pixel(&self, s: &FrameSetup, ray: &V3) -> u8 {
+        let dot = |row: &V3| row[0] * ray[0] + row[1] * ray[1] + row[2] * ray[2];
+        let d = s.body_to_ned.each_ref().map(dot);
+        let (cos, sin) = s.ugv_cos_sin;
+        let e = [cos * d[0] + sin * d[1], -sin * d[0] + cos * d[1], d[2]];
+        self.gray_along(s, &d, &e)
     }
 
     /// Renders the ground (or sky) into `pixels`, the row's pixels from column `first` on, the

@@ -1,5 +1,6 @@
 use super::*;
 use crate::world::{EpisodeSpec, Scenario, WorldParams};
+use lvs::lens::Calibration;
 
 const MARKER_SIDE_M: f64 = 0.5;
 
@@ -610,4 +611,64 @@ fn roll_and_pitch_during_the_exposure_blur_as_the_frames_of_the_turn_averaged() 
         render(&mut camera, &base),
         "no rate, no blur"
     );
+}
+
+/// The 150-degree fisheye the repository ships (`cameras/fisheye-150.yaml`).
+fn fisheye_150() -> Calibration {
+    let text = include_str!("../../../cameras/fisheye-150.yaml");
+    Calibration::parse(text).expect("the shipped calibration parses")
+}
+
+#[test]
+fn a_lens_renders_each_point_where_its_calibration_projects_it() {
+    let mut camera = black_marker_camera(params(640, 480))
+        .with_lens(fisheye_150())
+        .expect("the calibration's size is the camera's");
+    assert!(camera.lens().is_some());
+    // The marker 1.5 m ahead and 1 m right of the point below, 3 m down (40 degrees off the
+    // axis): the fisheye shows it where its calibration says, not where a pinhole would.
+    let mut scene = scene_above_marker(3.0, 0.0, 0.0, 0.0);
+    scene.camera_position_ned_m += Vector3::new(-1.5, -1.0, 0.0);
+    let marker = scene.ugv.marker_ned_m(&scene.ugv_params);
+    let (u, v) = camera.project(&scene, &marker).expect("in view");
+    // (Within 22 px: the UGV's dark side and shadow lie beyond.)
+    let ((cu, cv), n) = dark_blob(&render(&mut camera, &scene), u, v, 22.0);
+    assert!(n > 400, "the marker is seen ({n} px)");
+    assert!(
+        (cu - u).abs() < 1.0 && (cv - v).abs() < 1.0,
+        "{cu},{cv} vs {u},{v}"
+    );
+    let pinhole = black_marker_camera(params(640, 480));
+    let (pu, _) = pinhole.project(&scene, &marker).expect("in view");
+    assert!((pu - u).abs() > 8.0, "the lens bends it: {pu} vs {u}");
+    let wrong = black_marker_camera(params(320, 240)).with_lens(fisheye_150());
+    assert!(matches!(wrong, Err(CameraError::LensSize { .. })));
+}
+
+#[test]
+fn a_rectified_lens_frame_is_the_pinhole_frame() {
+    let lens = fisheye_150();
+    let p = params(640, 480);
+    let mut fisheye = Camera::new(p, lvs::marker::generate(256), MARKER_SIDE_M, 1)
+        .unwrap()
+        .with_lens(lens)
+        .unwrap();
+    let mut pinhole = Camera::new(p, lvs::marker::generate(256), MARKER_SIDE_M, 1).unwrap();
+    let rectifier = lvs::lens::Rectifier::new(&lens, p.pinhole()).unwrap();
+    let scene = scene_above_marker(2.0, 0.05, -0.03, 0.4);
+    let mut rectified = GrayImage::new(1, 1);
+    rectifier.rectify(&render(&mut fisheye, &scene), &mut rectified);
+    let sharp = render(&mut pinhole, &scene);
+    // Resampled twice (the lens, then the rectification), the central half of the frame
+    // differs from the pinhole's by a few gray levels on average.
+    let (mut sum, mut n) = (0u64, 0u64);
+    for y in 120..360 {
+        for x in 160..480 {
+            let d = i32::from(rectified.get_pixel(x, y)[0]) - i32::from(sharp.get_pixel(x, y)[0]);
+            sum += d.unsigned_abs() as u64;
+            n += 1;
+        }
+    }
+    let mean = sum as f64 / n as f64;
+    assert!(mean < 8.0, "mean difference {mean} gray levels");
 }

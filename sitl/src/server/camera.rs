@@ -25,6 +25,8 @@ pub struct CameraConfig {
     pub marker: Option<PathBuf>,
     /// Also write every frame to this directory as `frame_<sequence>.png`.
     pub save_frames: Option<PathBuf>,
+    /// A real lens to render through (its image size must be `params`'); None: the pinhole.
+    pub lens: Option<lvs::lens::Calibration>,
     /// Dropped and frozen frames.
     pub faults: CameraFaults,
 }
@@ -90,6 +92,7 @@ impl CameraConfig {
             fragment_bytes: mavwire::lvsf::DEFAULT_FRAGMENT_BYTES,
             marker: None,
             save_frames: None,
+            lens: None,
             faults: CameraFaults::default(),
         }
     }
@@ -134,8 +137,11 @@ impl CameraStream {
                 .into_luma8(),
             None => lvs::marker::generate(SHIPPED_MARKER_PX),
         };
-        let camera =
+        let mut camera =
             Camera::new(cfg.params, marker, lvs::marker::MARKER_SIDE_M, seed).context("camera")?;
+        if let Some(lens) = cfg.lens {
+            camera = camera.with_lens(lens).context("camera")?;
+        }
         if let Some(dir) = &cfg.save_frames {
             std::fs::create_dir_all(dir).with_context(|| {
                 format!(
@@ -159,7 +165,8 @@ impl CameraStream {
             addr = %cfg.addr,
             width_px = cfg.params.width_px,
             height_px = cfg.params.height_px,
-            fov_deg = cfg.params.fov_deg,
+            fov_deg = cfg.lens.map_or(cfg.params.fov_deg, |l| l.horizontal_fov_deg()),
+            lens = cfg.lens.map_or("pinhole", |l| l.distortion.name()),
             rate_hz = cfg.params.rate_hz,
             noise_std = cfg.params.noise_std,
             blur_radius_px = cfg.params.blur_radius_px,
@@ -298,6 +305,7 @@ mod tests {
             fragment_bytes: 1000,
             marker: None,
             save_frames,
+            lens: None,
             faults: CameraFaults::default(),
         }
     }

@@ -15,7 +15,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use policy::Policy;
 use sitl::world::Scenario;
 use train::baseline::PidParams;
-use train::env::EnvParams;
+use train::env::{EnvParams, LandingEnv, LensFile};
 use train::evaluate::{run_trials, write_trials_csv, PidPilot, Pilot, PolicyPilot, Summary, Trial};
 use train::plots;
 
@@ -54,6 +54,11 @@ struct Cli {
     /// with `--out`, each scenario's outputs go to OUT/NAME/.
     #[arg(long)]
     suite: Option<PathBuf>,
+    /// Fly with a real lens: an OpenCV / ROS camera_info YAML (plumb_bob or equidistant) of
+    /// the policy's image size; each frame is rendered through it and rectified to the
+    /// policy's pinhole before the LVS, as the companion's --camera-calibration does.
+    #[arg(long, value_name = "FILE")]
+    camera_calibration: Option<PathBuf>,
     /// Number of trials; trial i uses seed S + i.
     #[arg(long, default_value_t = 100)]
     trials: usize,
@@ -141,6 +146,18 @@ enum Flyer {
 
 impl Flyer {
     fn of(cli: &Cli) -> anyhow::Result<Self> {
+        let mut flyer = Self::without_lens(cli)?;
+        if let Some(path) = &cli.camera_calibration {
+            let (Flyer::Pid { env } | Flyer::Policy { env, .. }) = &mut flyer;
+            env.camera_calibration =
+                Some(LensFile::load(path).map_err(|e| anyhow::anyhow!("{e}"))?);
+            // The lens's rectification checked once, before any trial.
+            LandingEnv::new(env.clone()).map_err(|e| anyhow::anyhow!("{e}"))?;
+        }
+        Ok(flyer)
+    }
+
+    fn without_lens(cli: &Cli) -> anyhow::Result<Self> {
         match (&cli.policy, cli.controller) {
             (_, Some(Controller::Pid)) => {
                 let mut env = EnvParams::default();
