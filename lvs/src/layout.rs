@@ -67,68 +67,23 @@ impl ObservationLayout {
 
     /// Names of the values, in order (with units where they have one).
     pub fn fields(self) -> &'static [&'static str] {
-        // Every layout but the history is a prefix of the track's.
-        const LVS9_TRACK: [&str; STATE_LEN + 9] = [
-            "lvs_0",
-            "lvs_1",
-            "lvs_2",
-            "lvs_3",
-            "lvs_4",
-            "lvs_5",
-            "lvs_6",
-            "lvs_7",
-            "lvs_8",
-            "range_m",
-            "velocity_north_m_s",
-            "velocity_east_m_s",
-            "velocity_down_m_s",
+        const ALT_VEL: [&str; ALT_VEL_LEN] = alt_vel_fields!("");
+        const TRACK: [&str; 5] = [
             "marker_north_m",
             "marker_east_m",
             "ugv_velocity_north_m_s",
             "ugv_velocity_east_m_s",
             "marker_unseen_s",
         ];
-        const HISTORY: [&str; ALT_VEL_LEN * (1 + HISTORY_FRAMES)] = [
-            "lvs_0",
-            "lvs_1",
-            "lvs_2",
-            "lvs_3",
-            "lvs_4",
-            "lvs_5",
-            "lvs_6",
-            "lvs_7",
-            "lvs_8",
-            "range_m",
-            "velocity_north_m_s",
-            "velocity_east_m_s",
-            "velocity_down_m_s",
-            "lvs_0_prev1",
-            "lvs_1_prev1",
-            "lvs_2_prev1",
-            "lvs_3_prev1",
-            "lvs_4_prev1",
-            "lvs_5_prev1",
-            "lvs_6_prev1",
-            "lvs_7_prev1",
-            "lvs_8_prev1",
-            "range_m_prev1",
-            "velocity_north_m_s_prev1",
-            "velocity_east_m_s_prev1",
-            "velocity_down_m_s_prev1",
-            "lvs_0_prev2",
-            "lvs_1_prev2",
-            "lvs_2_prev2",
-            "lvs_3_prev2",
-            "lvs_4_prev2",
-            "lvs_5_prev2",
-            "lvs_6_prev2",
-            "lvs_7_prev2",
-            "lvs_8_prev2",
-            "range_m_prev2",
-            "velocity_north_m_s_prev2",
-            "velocity_east_m_s_prev2",
-            "velocity_down_m_s_prev2",
-        ];
+        // Every layout but the history is a prefix of the track's.
+        const LVS9_TRACK: [&str; ALT_VEL_LEN + 5] = join(ALT_VEL, TRACK);
+        const HISTORY: [&str; ALT_VEL_LEN * (1 + HISTORY_FRAMES)] = join(
+            join::<ALT_VEL_LEN, ALT_VEL_LEN, { 2 * ALT_VEL_LEN }>(
+                ALT_VEL,
+                alt_vel_fields!("_prev1"),
+            ),
+            alt_vel_fields!("_prev2"),
+        );
         match self {
             Self::Lvs9 => &LVS9_TRACK[..STATE_LEN],
             Self::Lvs9AltVel => &LVS9_TRACK[..ALT_VEL_LEN],
@@ -136,6 +91,43 @@ impl ObservationLayout {
             Self::Lvs9AltVelHistory => &HISTORY,
         }
     }
+}
+
+/// The names of `lvs9_alt_vel`'s values, each with `suffix`.
+macro_rules! alt_vel_fields {
+    ($suffix:literal) => {
+        [
+            concat!("lvs_0", $suffix),
+            concat!("lvs_1", $suffix),
+            concat!("lvs_2", $suffix),
+            concat!("lvs_3", $suffix),
+            concat!("lvs_4", $suffix),
+            concat!("lvs_5", $suffix),
+            concat!("lvs_6", $suffix),
+            concat!("lvs_7", $suffix),
+            concat!("lvs_8", $suffix),
+            concat!("range_m", $suffix),
+            concat!("velocity_north_m_s", $suffix),
+            concat!("velocity_east_m_s", $suffix),
+            concat!("velocity_down_m_s", $suffix),
+        ]
+    };
+}
+use alt_vel_fields;
+
+/// `a` then `b` (N = A + B).
+const fn join<const A: usize, const B: usize, const N: usize>(
+    a: [&'static str; A],
+    b: [&'static str; B],
+) -> [&'static str; N] {
+    assert!(A + B == N);
+    let mut out = [""; N];
+    let mut i = 0;
+    while i < N {
+        out[i] = if i < A { a[i] } else { b[i - A] };
+        i += 1;
+    }
+    out
 }
 
 impl ObservationLayout {
