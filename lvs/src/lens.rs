@@ -105,6 +105,11 @@ impl Calibration {
             }
         };
         let (width_px, height_px) = (size("image_width")?, size("image_height")?);
+        if width_px < 2 || height_px < 2 {
+            return Err(format!(
+                "a {width_px}x{height_px} image: at least 2x2 pixels needed"
+            ));
+        }
         let k = numbers(&values, "camera_matrix")?;
         if k.len() != 9 {
             return Err(format!(
