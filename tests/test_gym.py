@@ -28,7 +28,7 @@ def test_the_env_passes_gymnasiums_checker_and_registers_as_uav_ugv_landing_v0()
     assert isinstance(env.unwrapped, uav_ugv_landing.LandingEnv)
     check_env(env.unwrapped, skip_render_check=False)
     obs, info = env.reset(seed=7)
-    assert obs.shape == (13,) and obs.dtype == np.float32  # scratch: lvs9_alt_vel
+    assert obs.shape == (39,) and obs.dtype == np.float32  # scratch: lvs9_alt_vel_h3
     assert env.unwrapped.fields[9] == "range_m"
     frame = env.render()
     assert frame.shape == (480, 640, 3) and frame.dtype == np.uint8 and frame.std() > 5
@@ -55,7 +55,7 @@ def test_the_vector_env_steps_n_envs_as_the_single_envs_do_and_autoresets():
     n, steps = 3, 30
     vector = gym.make_vec("UavUgvLanding-v0", num_envs=n, vectorization_mode="vector_entry_point",
                           threads=2, scenario="a", max_episode_s=1.0)
-    assert vector.observation_space.shape == (n, 13)
+    assert vector.observation_space.shape == (n, 39)
     obs, _ = vector.reset(seed=20)
     singles = [uav_ugv_landing.LandingEnv(scenario="a", max_episode_s=1.0) for _ in range(n)]
     single_obs = [e.reset(seed=20 + i)[0] for i, e in enumerate(singles)]

@@ -88,9 +88,10 @@ def test_sb3_sac_learns_to_land_on_a_still_ugv_from_a_low_hover(tmp_path):
     # finds the landing in a few thousand steps (TD3 does not: docs/python.md).
     scenario = tmp_path / "still.toml"
     scenario.write_text(STILL_UGV)
-    # The reward this test was calibrated on: eqs. 5-6 and the progress term (with the scratch
-    # preset's touchdown term too, SAC did not land within these 6,000 steps).
-    env = uav_ugv_landing.LandingEnv(scenario=str(scenario), max_episode_s=10,
+    # The reward and observation this test was calibrated on: eqs. 5-6 and the progress term
+    # (with the scratch preset's touchdown term too, SAC did not land within these 6,000
+    # steps), on lvs9_alt_vel.
+    env = uav_ugv_landing.LandingEnv(scenario=str(scenario), max_episode_s=10, layout="lvs9_alt_vel",
                                      env={"takeoff_altitude_m": 1.5, "reward": {"touchdown_distance_per_m": 0}})
     model = baseline().make_model("sac", env, seed=0)
     model.learning_starts = 500

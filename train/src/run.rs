@@ -180,13 +180,15 @@ impl TrainConfig {
         match name {
             "paper" => Ok(paper),
             // From scratch, no teacher: the observation the companion builds from the LVS and
-            // PX4's telemetry, eqs. 5-6 plus a progress reward and a touchdown-distance term, a
-            // privileged critic, the usual off-policy schedule (one update per env step on
-            // batches of 128 after a random warm-up) instead of the paper's 50 updates per
-            // episode on batches of 16, 3-step returns, and a penalty that keeps the actor out
-            // of tanh's tails: the best of the variants measured in docs/training.md
-            // (normalised observations and 20 s episodes did worse); the policy is the best of
-            // the actors validated on 40 flights every 50 episodes from the 500th.
+            // PX4's telemetry over the last three frames, eqs. 5-6 plus a progress reward and a
+            // touchdown-distance term, a privileged critic, the usual off-policy schedule (one
+            // update per env step, run beside the env, on batches of 128 after a random
+            // warm-up) instead of the paper's 50 updates per episode on batches of 16, 3-step
+            // returns, and a penalty that keeps the actor out of tanh's tails: the best of the
+            // variants measured in docs/training.md (normalised observations and 20 s episodes
+            // did worse); the policy is the best of the actors validated every 50 episodes from
+            // the 500th on 40 flights of the test scenarios' conditions (a and b, seeds of the
+            // trial's own).
             "scratch" => Ok(Self {
                 schedule: Schedule {
                     batch_size: 128,
@@ -196,6 +198,7 @@ impl TrainConfig {
                     random_steps: 2_000,
                     privileged_critic: true,
                     n_step: 3,
+                    updates_during_episode: true,
                     ..Schedule::default()
                 },
                 td3: Td3Config {
@@ -210,7 +213,7 @@ impl TrainConfig {
                     every: 50,
                     from: 500,
                     flights: 40,
-                    ..Selection::default()
+                    scenarios: vec!["a".into(), "b".into()],
                 },
                 sac: SacConfig {
                     actor_lr: 3e-4,
@@ -219,7 +222,7 @@ impl TrainConfig {
                     ..SacConfig::default()
                 },
                 env: EnvParams {
-                    layout: ObservationLayout::Lvs9AltVel,
+                    layout: ObservationLayout::Lvs9AltVelHistory,
                     reward: RewardParams {
                         progress_per_m: 10.0,
                         touchdown_distance_per_m: 50.0,

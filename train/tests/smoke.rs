@@ -225,9 +225,13 @@ fn a_from_scratch_run_of_two_envs_repeats_bit_for_bit_on_any_number_of_threads()
 #[test]
 fn updates_in_flight_move_the_actor_within_an_episode_and_repeat_bit_for_bit() {
     let mut config = tiny_of("scratch", Algo::Td3, Curriculum::None);
-    config.env.layout = lvs::layout::ObservationLayout::Lvs9AltVelHistory;
+    assert_eq!(
+        config.env.layout,
+        lvs::layout::ObservationLayout::Lvs9AltVelHistory
+    );
     config.schedule.random_steps = 0;
     config.schedule.batch_size = 8;
+    config.schedule.updates_during_episode = false;
     let at_the_end = run(&config);
     config.schedule.updates_during_episode = true;
     let in_flight = run(&config);
