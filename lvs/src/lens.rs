@@ -562,6 +562,10 @@ distortion_coefficients: !!opencv-matrix
             .contains("`kannala` is not supported"));
         let skew = ROS_PLUMB_BOB.replace("[420.5, 0, 319.5", "[420.5, 2, 319.5");
         assert!(Calibration::parse(&skew).unwrap_err().contains("no skew"));
+        let tiny = ROS_PLUMB_BOB.replace("image_width: 640", "image_width: 1");
+        assert!(Calibration::parse(&tiny)
+            .unwrap_err()
+            .contains("at least 2x2"));
         assert!(Calibration::parse("image_width 640")
             .unwrap_err()
             .contains("line 1"));

@@ -357,11 +357,8 @@ impl TrainConfig {
             return bad("demos: bc_updates and bc_alpha need demo_episodes > 0");
         }
         if self.selection.every > 0 {
-            let scenarios = self.selection.scenarios.len();
-            if scenarios == 0 || self.selection.flights < scenarios {
-                return bad(
-                    "selection: select_flights must be at least one per validation scenario",
-                );
+            if self.selection.scenarios.is_empty() {
+                return bad("selection: no validation scenario");
             }
             self.selection
                 .validation_set()

@@ -39,7 +39,8 @@ pub struct Selection {
     #[arg(long = "select-flights", default_value_t = 20)]
     pub flights: usize,
     /// The scenarios the validation flights fly, comma-separated: task types, `a`, `b` or
-    /// scenario files, as `evaluate --scenario` takes them.
+    /// scenario files, as `evaluate --scenario` takes them; `NAME:N` gives one N flights (a
+    /// scenario without randomness, such as `a`, needs one) and the others share the rest.
     #[arg(long = "select-scenarios", value_delimiter = ',', default_values_t = Selection::default().scenarios)]
     pub scenarios: Vec<String>,
 }
@@ -56,15 +57,45 @@ impl Default for Selection {
 }
 
 impl Selection {
-    /// The validation scenarios, each with its flights (the later ones take the remainder).
-    pub fn validation_set(&self) -> Result<Vec<(Scenario, usize)>, ScenarioError> {
-        let n = self.scenarios.len();
-        self.scenarios
+    /// The validation scenarios, each with its flights: a `NAME:N` entry's N, the rest shared
+    /// evenly by the others (the later ones take the remainder); why not, in one line.
+    pub fn validation_set(&self) -> Result<Vec<(Scenario, usize)>, String> {
+        let entries: Vec<(&str, Option<usize>)> = self
+            .scenarios
             .iter()
-            .enumerate()
-            .map(|(k, name)| {
-                let flights = self.flights / n + usize::from(k >= n - self.flights % n);
-                Ok((Scenario::named_or_file(name)?, flights))
+            .map(|entry| match entry.rsplit_once(':') {
+                Some((name, n)) if n.parse::<usize>().is_ok() => (name, n.parse().ok()),
+                _ => (entry.as_str(), None),
+            })
+            .collect();
+        let fixed: usize = entries.iter().filter_map(|(_, n)| *n).sum();
+        let shared = entries.iter().filter(|(_, n)| n.is_none()).count();
+        let rest = self.flights.checked_sub(fixed).ok_or_else(|| {
+            format!(
+                "the scenarios' own flights add up to {fixed}, more than the {} flights",
+                self.flights
+            )
+        })?;
+        if shared == 0 && rest > 0 {
+            return Err(format!(
+                "the scenarios' own flights add up to {fixed}, not the {} flights",
+                self.flights
+            ));
+        }
+        if entries.iter().any(|(_, n)| *n == Some(0)) || (shared > 0 && rest < shared) {
+            return Err("every validation scenario needs at least one flight".into());
+        }
+        let mut k = 0;
+        entries
+            .into_iter()
+            .map(|(name, n)| {
+                let flights = n.unwrap_or_else(|| {
+                    k += 1;
+                    rest / shared + usize::from(k > shared - rest % shared)
+                });
+                let scenario =
+                    Scenario::named_or_file(name).map_err(|e: ScenarioError| e.to_string())?;
+                Ok((scenario, flights))
             })
             .collect()
     }
@@ -267,5 +298,30 @@ mod tests {
         );
         let unknown = s(4, &["basic", "nowhere"]).validation_set();
         assert!(unknown.is_err());
+        // One flight of scenario a (it has no random element), the rest for b.
+        assert_eq!(
+            counts(s(41, &["a:1", "b"])),
+            [("a".to_string(), 1), ("b".to_string(), 40)]
+        );
+        assert_eq!(
+            counts(s(10, &["basic", "a:3", "frontier"]))
+                .iter()
+                .map(|(_, n)| *n)
+                .collect::<Vec<_>>(),
+            [3, 3, 4]
+        );
+        assert!(s(3, &["a:4", "b"])
+            .validation_set()
+            .unwrap_err()
+            .contains("add up to 4"));
+        assert!(
+            s(4, &["a:4", "b"]).validation_set().is_err(),
+            "b has none left"
+        );
+        assert!(s(4, &["a:0", "b"]).validation_set().is_err());
+        assert!(
+            s(40, &["a:1", "b:10"]).validation_set().is_err(),
+            "29 flights unused"
+        );
     }
 }
