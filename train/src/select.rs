@@ -83,7 +83,9 @@ impl Selection {
             ));
         }
         if entries.iter().any(|(_, n)| *n == Some(0)) || (shared > 0 && rest < shared) {
-            return Err("every validation scenario needs at least one flight".into());
+            return Err(
+                "select_flights must give every validation scenario at least one flight".into(),
+            );
         }
         let mut k = 0;
         entries
