@@ -9,7 +9,7 @@ import subprocess
 import time
 
 from conftest import ROOT, wall
-from test_companion import Companion, landing_policy, start_companion  # noqa: F401 (fixture)
+from test_companion import landing_policy, start_companion  # noqa: F401 (fixture)
 from test_evaluate import EVALUATE_BIN
 from test_policy import assert_one_error_line
 

@@ -161,7 +161,12 @@ impl Calibration {
                 ))
             }
         };
-        let calibration = Self {
+        if [fx_px, fy_px, cx_px, cy_px].iter().any(|x| !x.is_finite())
+            || d.iter().any(|x| !x.is_finite())
+        {
+            return Err("a value is not finite".into());
+        }
+        Ok(Self {
             width_px,
             height_px,
             fx_px,
@@ -169,31 +174,19 @@ impl Calibration {
             cx_px,
             cy_px,
             distortion,
-        };
-        if [fx_px, fy_px, cx_px, cy_px].iter().any(|x| !x.is_finite())
-            || d.iter().any(|x| !x.is_finite())
-        {
-            return Err("a value is not finite".into());
-        }
-        Ok(calibration)
+        })
     }
 
     /// The pixel (OpenCV coordinates) camera-frame ray `ray` meets, if the lens images it:
     /// in front of the camera for `plumb_bob`, less than 180 degrees off the axis for
     /// `equidistant`. The pixel may lie outside the image.
     pub fn project(&self, ray: &Vector3<f64>) -> Option<[f64; 2]> {
-        let (x, y) = match self.distortion {
-            Distortion::PlumbBob { k1, k2, p1, p2, k3 } => {
+        let [x, y] = match self.distortion {
+            Distortion::PlumbBob { .. } => {
                 if ray.z <= 1e-9 {
                     return None;
                 }
-                let (a, b) = (ray.x / ray.z, ray.y / ray.z);
-                let r2 = a * a + b * b;
-                let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
-                (
-                    a * radial + 2.0 * p1 * a * b + p2 * (r2 + 2.0 * a * a),
-                    b * radial + p1 * (r2 + 2.0 * b * b) + 2.0 * p2 * a * b,
-                )
+                self.plumb_bob(ray.x / ray.z, ray.y / ray.z)
             }
             Distortion::Equidistant { .. } => {
                 let r = ray.x.hypot(ray.y);
@@ -202,10 +195,10 @@ impl Calibration {
                     return None;
                 }
                 if r < 1e-12 {
-                    (0.0, 0.0)
+                    [0.0, 0.0]
                 } else {
                     let scale = self.theta_distorted(theta) / r;
-                    (ray.x * scale, ray.y * scale)
+                    [ray.x * scale, ray.y * scale]
                 }
             }
         };
@@ -220,24 +213,17 @@ impl Calibration {
         match self.distortion {
             Distortion::PlumbBob { .. } => {
                 // Newton on the 2-D map from undistorted to distorted coordinates, its
-                // Jacobian by central differences.
-                let distort = |a: f64, b: f64| {
-                    let p = self.project(&Vector3::new(a, b, 1.0)).unwrap_or([0.0; 2]);
-                    [
-                        (p[0] - self.cx_px) / self.fx_px,
-                        (p[1] - self.cy_px) / self.fy_px,
-                    ]
-                };
+                // Jacobian by forward differences.
                 let (mut a, mut b) = (xd, yd);
                 for _ in 0..20 {
-                    let [fa, fb] = distort(a, b);
+                    let [fa, fb] = self.plumb_bob(a, b);
                     let (ea, eb) = (fa - xd, fb - yd);
                     if ea.abs().max(eb.abs()) < 1e-12 {
                         break;
                     }
                     let h = 1e-6;
-                    let [pa, pb] = distort(a + h, b);
-                    let [qa, qb] = distort(a, b + h);
+                    let [pa, pb] = self.plumb_bob(a + h, b);
+                    let [qa, qb] = self.plumb_bob(a, b + h);
                     let (j11, j21) = ((pa - fa) / h, (pb - fb) / h);
                     let (j12, j22) = ((qa - fa) / h, (qb - fb) / h);
                     let det = j11 * j22 - j12 * j21;
@@ -269,6 +255,19 @@ impl Calibration {
                 Vector3::new(sin * xd / rd, sin * yd / rd, cos)
             }
         }
+    }
+
+    /// The plumb_bob model's distorted normalised coordinates of the undistorted (`a`, `b`).
+    fn plumb_bob(&self, a: f64, b: f64) -> [f64; 2] {
+        let Distortion::PlumbBob { k1, k2, p1, p2, k3 } = self.distortion else {
+            return [a, b];
+        };
+        let r2 = a * a + b * b;
+        let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+        [
+            a * radial + 2.0 * p1 * a * b + p2 * (r2 + 2.0 * a * a),
+            b * radial + p1 * (r2 + 2.0 * b * b) + 2.0 * p2 * a * b,
+        ]
     }
 
     /// The equidistant model's distorted angle of `theta`.
@@ -438,11 +437,6 @@ impl Rectifier {
             target,
             taps,
         })
-    }
-
-    /// The pinhole the rectified frames are of.
-    pub fn target(&self) -> Pinhole {
-        self.target
     }
 
     /// `source`, a frame of the calibrated camera, resampled into `out` (resized to the

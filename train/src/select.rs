@@ -17,7 +17,7 @@ use crate::evaluate::{fly_trial, EvaluateError, PolicyPilot};
 use policy::onnx::Mlp;
 use policy::Contract;
 use serde::{Deserialize, Serialize};
-use sitl::world::{Scenario, ScenarioError};
+use sitl::world::Scenario;
 use std::path::Path;
 use std::sync::mpsc;
 use std::thread::JoinHandle;
@@ -63,25 +63,22 @@ impl Selection {
         let entries: Vec<(&str, Option<usize>)> = self
             .scenarios
             .iter()
-            .map(|entry| match entry.rsplit_once(':') {
-                Some((name, n)) if n.parse::<usize>().is_ok() => (name, n.parse().ok()),
-                _ => (entry.as_str(), None),
+            .map(|entry| {
+                let counted = entry
+                    .rsplit_once(':')
+                    .and_then(|(name, n)| Some((name, n.parse::<usize>().ok()?)));
+                counted.map_or((entry.as_str(), None), |(name, n)| (name, Some(n)))
             })
             .collect();
         let fixed: usize = entries.iter().filter_map(|(_, n)| *n).sum();
         let shared = entries.iter().filter(|(_, n)| n.is_none()).count();
-        let rest = self.flights.checked_sub(fixed).ok_or_else(|| {
-            format!(
-                "the scenarios' own flights add up to {fixed}, more than the {} flights",
-                self.flights
-            )
-        })?;
-        if shared == 0 && rest > 0 {
+        if fixed > self.flights || (shared == 0 && fixed != self.flights) {
             return Err(format!(
                 "the scenarios' own flights add up to {fixed}, not the {} flights",
                 self.flights
             ));
         }
+        let rest = self.flights - fixed;
         if entries.iter().any(|(_, n)| *n == Some(0)) || (shared > 0 && rest < shared) {
             return Err(
                 "select_flights must give every validation scenario at least one flight".into(),
@@ -95,8 +92,7 @@ impl Selection {
                     k += 1;
                     rest / shared + usize::from(k > shared - rest % shared)
                 });
-                let scenario =
-                    Scenario::named_or_file(name).map_err(|e: ScenarioError| e.to_string())?;
+                let scenario = Scenario::named_or_file(name).map_err(|e| e.to_string())?;
                 Ok((scenario, flights))
             })
             .collect()

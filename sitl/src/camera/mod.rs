@@ -278,7 +278,8 @@ pub struct Camera {
     lens: Option<Arc<Lens>>,
 }
 
-/// A real lens: its calibration and every pixel's ray.
+/// A real lens: its calibration (whose fx is the footprint's and the motion blur's focal
+/// length) and every pixel's ray.
 #[derive(Debug)]
 struct Lens {
     calibration: Calibration,
@@ -286,13 +287,6 @@ struct Lens {
     /// footprint formula (`ground_point`) gives the pixel's own: the unit ray divided by the
     /// focal length times the pixel's angular size.
     rays_body: Vec<V3>,
-}
-
-impl Lens {
-    /// The lens's focal length, pixels (the footprint's scale, the motion blur's).
-    fn focal_length_px(&self) -> f64 {
-        self.calibration.fx_px
-    }
 }
 
 type V3 = [f32; 3];
@@ -447,14 +441,20 @@ impl Camera {
             });
         }
         let f = calibration.fx_px;
+        // The rays of the pixel centres and of one more column and row, for each pixel's
+        // angular size against its right and lower neighbours.
+        let stride = w as usize + 1;
+        let grid: Vec<Vector3<f64>> = (0..=h)
+            .flat_map(|v| (0..=w).map(move |u| [f64::from(u), f64::from(v)]))
+            .map(|pixel| calibration.unproject(pixel))
+            .collect();
         let mut rays_body = Vec::with_capacity((w * h) as usize);
-        for v in 0..h {
-            for u in 0..w {
-                let (u, v) = (f64::from(u), f64::from(v));
-                let ray = calibration.unproject([u, v]);
+        for v in 0..h as usize {
+            for u in 0..w as usize {
+                let ray = &grid[v * stride + u];
                 let size = ray
-                    .angle(&calibration.unproject([u + 1.0, v]))
-                    .max(ray.angle(&calibration.unproject([u, v + 1.0])));
+                    .angle(&grid[v * stride + u + 1])
+                    .max(ray.angle(&grid[(v + 1) * stride + u]));
                 // Camera frame (right, down, axis) to body (forward, right, down).
                 let body = Vector3::new(-ray.y, ray.x, ray.z) / (f * size);
                 rays_body.push(v3(&body));
@@ -478,7 +478,7 @@ impl Camera {
     fn focal_length_px(&self) -> f64 {
         self.lens
             .as_deref()
-            .map_or(self.params.focal_length_px(), Lens::focal_length_px)
+            .map_or(self.params.focal_length_px(), |l| l.calibration.fx_px)
     }
 
     /// Side of the marker on the plate, m.
