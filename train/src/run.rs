@@ -187,8 +187,8 @@ impl TrainConfig {
             // returns, and a penalty that keeps the actor out of tanh's tails: the best of the
             // variants measured in docs/training.md (normalised observations and 20 s episodes
             // did worse); the policy is the best of the actors validated every 50 episodes from
-            // the 500th on 40 flights of the test scenarios' conditions (a and b, seeds of the
-            // trial's own).
+            // the 500th on 41 flights of the test scenarios' conditions (one of a, which has no
+            // random element, and 40 of b, seeds of the trial's own).
             "scratch" => Ok(Self {
                 schedule: Schedule {
                     batch_size: 128,
@@ -212,8 +212,8 @@ impl TrainConfig {
                 selection: Selection {
                     every: 50,
                     from: 500,
-                    flights: 40,
-                    scenarios: vec!["a".into(), "b".into()],
+                    flights: 41,
+                    scenarios: vec!["a:1".into(), "b".into()],
                 },
                 sac: SacConfig {
                     actor_lr: 3e-4,
