@@ -14,9 +14,9 @@
 //! Same spec, seed and actions give the same observations and rewards, bit for bit.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use crate::file_param::FileParam;
 use image::GrayImage;
 use lvs::layout::{ObservationLayout, Observer};
 use lvs::lens::{Calibration, CalibrationError, Rectifier};
@@ -180,35 +180,8 @@ pub struct EnvParams {
     pub camera_calibration: Option<LensFile>,
 }
 
-/// A calibration file named in the parameters, read when they are: (de)serialised as its path.
-#[derive(Clone, Debug, PartialEq)]
-pub struct LensFile {
-    pub path: PathBuf,
-    pub calibration: Calibration,
-}
-
-impl LensFile {
-    /// Reads the calibration at `path`.
-    pub fn load(path: &Path) -> Result<Self, CalibrationError> {
-        Ok(Self {
-            path: path.to_path_buf(),
-            calibration: Calibration::load(path)?,
-        })
-    }
-}
-
-impl Serialize for LensFile {
-    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        self.path.serialize(s)
-    }
-}
-
-impl<'de> Deserialize<'de> for LensFile {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
-        let path = PathBuf::deserialize(d)?;
-        Self::load(&path).map_err(serde::de::Error::custom)
-    }
-}
+/// A calibration file named in the parameters (serialised as its path).
+pub type LensFile = FileParam<Calibration>;
 
 impl Default for EnvParams {
     fn default() -> Self {
@@ -350,7 +323,7 @@ impl EnvParams {
             camera_model: self
                 .camera_calibration
                 .as_ref()
-                .map_or("pinhole", |l| l.calibration.distortion.name())
+                .map_or("pinhole", |l| l.value.distortion.name())
                 .to_string(),
             marker_side_m: lvs::marker::MARKER_SIDE_M,
             provenance,
@@ -439,16 +412,15 @@ impl LandingEnv {
         )?;
         let mut lens = None;
         if let Some(file) = &params.camera_calibration {
-            camera = camera.with_lens(file.calibration)?;
-            let rectifier = Rectifier::new(&file.calibration, params.camera.pinhole()).map_err(
-                |e| match e {
+            camera = camera.with_lens(file.value)?;
+            let rectifier =
+                Rectifier::new(&file.value, params.camera.pinhole()).map_err(|e| match e {
                     CalibrationError::Mismatch(m) => CalibrationError::Invalid {
                         path: file.path.clone(),
                         reason: m,
                     },
                     other => other,
-                },
-            )?;
+                })?;
             let raw = GrayImage::new(params.camera.width_px, params.camera.height_px);
             lens = Some((Arc::new(rectifier), raw));
         }
@@ -706,6 +678,7 @@ impl LandingEnv {
 mod tests {
     use super::*;
     use sitl::world::EndReason;
+    use std::path::{Path, PathBuf};
 
     fn env(layout: ObservationLayout) -> LandingEnv {
         LandingEnv::new(EnvParams {

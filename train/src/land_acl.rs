@@ -2,8 +2,9 @@
 //!
 //! - Task types (Table 1), in order: `Basic` (UGV speed), `Default` (+ acceleration and turn
 //!   rate), `Frontier` (+ wind). Their parameter ranges are sitl's `Scenario::basic`,
-//!   `Scenario::default_task` and `Scenario::frontier`; a task U = (v, a, omega, wind) becomes an
-//!   episode through `Scenario::task`.
+//!   `Scenario::default_task` and `Scenario::frontier`, or a scenario file's for a wider
+//!   Frontier (`TaskSet`); a task U = (v, a, omega, wind) becomes an episode through
+//!   `Scenario::with_task`.
 //! - The difficulty discriminator DD (Table 2): U's four parameters, each scaled by its largest
 //!   value over all types, -> 15 -> 8 -> 1, LeakyReLU, tanh. Its output z is read as the
 //!   success probability P = (tanh z + 1) / 2 and trained with binary cross-entropy on P against
@@ -17,6 +18,7 @@
 //!   type's critical difficulty (the upper end of every range) without exploration; with at
 //!   least `test_successes` successes the type switches to the next one.
 
+use crate::file_param::FileParam;
 use crate::nets::{adam, Hidden, Net};
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, VarMap};
@@ -62,7 +64,18 @@ pub struct LandAclConfig {
     /// Discriminator updates (full buffer) after every outcome.
     #[arg(long, default_value_t = 20)]
     pub dd_updates: usize,
+    /// The Frontier task type's scenario, a scenario file (default: the paper's `frontier`):
+    /// its four ranges (UGV speed, acceleration, turn rate, wind) are the type's task
+    /// parameters, and the rest of it (start pose, gusts, delay, light, exposure, the UGV's top
+    /// speed) goes into every Frontier episode. It is also what `--curriculum none` and the
+    /// demonstrations draw from.
+    #[arg(long, value_parser = ScenarioFile::parse_arg)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub frontier: Option<ScenarioFile>,
 }
+
+/// A scenario file named in the parameters (serialised as its path).
+pub type ScenarioFile = FileParam<Scenario>;
 
 impl Default for LandAclConfig {
     fn default() -> Self {
@@ -77,6 +90,7 @@ impl Default for LandAclConfig {
             dd_buffer: 100,
             dd_lr: 1e-3,
             dd_updates: 20,
+            frontier: None,
         }
     }
 }
@@ -119,26 +133,6 @@ impl TaskType {
         }
     }
 
-    /// The type's scenario in sitl.
-    pub fn scenario(self) -> Scenario {
-        match self {
-            TaskType::Basic => Scenario::basic(),
-            TaskType::Default => Scenario::default_task(),
-            TaskType::Frontier => Scenario::frontier(),
-        }
-    }
-
-    /// The type's parameter ranges, from its scenario.
-    pub fn bounds(self) -> TaskBounds {
-        let s = self.scenario();
-        TaskBounds {
-            v_ugv_m_s: s.ugv_speed_m_s.into(),
-            a_ugv_m_s2: s.ugv_accel_m_s2.into(),
-            omega_ugv_rad_s: s.ugv_turn_rate_rad_s.into(),
-            wind_max_m_s: s.wind_max_speed_m_s.into(),
-        }
-    }
-
     /// The next harder type (None after Frontier).
     pub fn next(self) -> Option<TaskType> {
         match self {
@@ -147,10 +141,56 @@ impl TaskType {
             TaskType::Frontier => None,
         }
     }
+}
 
-    /// The critical difficulty: the upper end of every range.
-    pub fn critical(self) -> Task {
-        let b = self.bounds();
+/// The task types' scenarios: `basic` and `default` as in Table 1, `frontier` the paper's or a
+/// wider one of the user's (`LandAclConfig::frontier`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskSet {
+    frontier: Scenario,
+}
+
+impl TaskSet {
+    /// The paper's three types.
+    pub fn paper() -> Self {
+        Self {
+            frontier: Scenario::frontier(),
+        }
+    }
+
+    /// The types of `config`: its Frontier file's, else the paper's.
+    pub fn of(config: &LandAclConfig) -> Self {
+        config
+            .frontier
+            .as_ref()
+            .map_or_else(Self::paper, |file| Self {
+                frontier: file.value.clone(),
+            })
+    }
+
+    /// The type's scenario.
+    pub fn scenario(&self, task_type: TaskType) -> Scenario {
+        match task_type {
+            TaskType::Basic => Scenario::basic(),
+            TaskType::Default => Scenario::default_task(),
+            TaskType::Frontier => self.frontier.clone(),
+        }
+    }
+
+    /// The type's parameter ranges, from its scenario.
+    pub fn bounds(&self, task_type: TaskType) -> TaskBounds {
+        let s = self.scenario(task_type);
+        TaskBounds {
+            v_ugv_m_s: s.ugv_speed_m_s.into(),
+            a_ugv_m_s2: s.ugv_accel_m_s2.into(),
+            omega_ugv_rad_s: s.ugv_turn_rate_rad_s.into(),
+            wind_max_m_s: s.wind_max_speed_m_s.into(),
+        }
+    }
+
+    /// The type's critical difficulty: the upper end of every range.
+    pub fn critical(&self, task_type: TaskType) -> Task {
+        let b = self.bounds(task_type);
         Task {
             v_ugv_m_s: b.v_ugv_m_s[1],
             a_ugv_m_s2: b.a_ugv_m_s2[1],
@@ -159,9 +199,9 @@ impl TaskType {
         }
     }
 
-    /// GetTask of Algorithm 1: a uniform draw from the ranges.
-    pub fn draw(self, rng: &mut ChaCha8Rng) -> Task {
-        let b = self.bounds();
+    /// GetTask of Algorithm 1: a uniform draw from the type's ranges.
+    pub fn draw(&self, task_type: TaskType, rng: &mut ChaCha8Rng) -> Task {
+        let b = self.bounds(task_type);
         let mut u = |[lo, hi]: [f64; 2]| lo + (hi - lo) * rng.random::<f64>();
         Task {
             v_ugv_m_s: u(b.v_ugv_m_s),
@@ -169,6 +209,44 @@ impl TaskType {
             omega_ugv_rad_s: u(b.omega_ugv_rad_s),
             wind_max_m_s: u(b.wind_max_m_s),
         }
+    }
+
+    /// The episode of a task of `task_type` and `seed` (start pose, wind draws, ... from the
+    /// seed): a Frontier task in the Frontier scenario, a `basic` or `default` one in the
+    /// paper's (`Scenario::task`), the four parameters fixed.
+    pub fn episode(&self, task_type: TaskType, task: &Task, seed: u64) -> EpisodeSpec {
+        let base = match task_type {
+            TaskType::Frontier => &self.frontier,
+            TaskType::Basic | TaskType::Default => &Scenario::frontier(),
+        };
+        base.with_task(
+            task.v_ugv_m_s,
+            task.a_ugv_m_s2,
+            task.omega_ugv_rad_s,
+            task.wind_max_m_s,
+        )
+        .sample(seed)
+    }
+
+    /// The discriminator's input: each parameter over its largest value in any type (|omega|:
+    /// the turn direction flips during the episode anyway).
+    pub fn features(&self, task: &Task) -> [f32; 4] {
+        let largest = |range: fn(&TaskBounds) -> [f64; 2]| {
+            TaskType::ALL
+                .iter()
+                .map(|&t| {
+                    let [lo, hi] = range(&self.bounds(t));
+                    lo.abs().max(hi.abs())
+                })
+                .fold(1e-9, f64::max)
+        };
+        let scale = |x: f64, range| (x / largest(range)) as f32;
+        [
+            scale(task.v_ugv_m_s, |b| b.v_ugv_m_s),
+            scale(task.a_ugv_m_s2, |b| b.a_ugv_m_s2),
+            scale(task.omega_ugv_rad_s.abs(), |b| b.omega_ugv_rad_s),
+            scale(task.wind_max_m_s, |b| b.wind_max_m_s),
+        ]
     }
 }
 
@@ -186,30 +264,6 @@ pub struct Task {
 }
 
 impl Task {
-    /// The episode this task and `seed` give (start pose, wind draws, ... from the seed).
-    pub fn episode(&self, seed: u64) -> EpisodeSpec {
-        Scenario::task(
-            self.v_ugv_m_s,
-            self.a_ugv_m_s2,
-            self.omega_ugv_rad_s,
-            self.wind_max_m_s,
-        )
-        .sample(seed)
-    }
-
-    /// The discriminator's input: each parameter over its largest value in any type (|omega|:
-    /// the turn direction flips during the episode anyway).
-    pub fn features(&self) -> [f32; 4] {
-        let f = TaskType::Frontier.bounds();
-        let scale = |x: f64, [lo, hi]: [f64; 2]| (x / lo.abs().max(hi.abs()).max(1e-9)) as f32;
-        [
-            scale(self.v_ugv_m_s, f.v_ugv_m_s),
-            scale(self.a_ugv_m_s2, f.a_ugv_m_s2),
-            scale(self.omega_ugv_rad_s.abs(), f.omega_ugv_rad_s),
-            scale(self.wind_max_m_s, f.wind_max_m_s),
-        ]
-    }
-
     /// Randomised by N(0, (std_frac * width)^2) per parameter, then clipped to `bounds`.
     fn randomized(&self, bounds: &TaskBounds, std_frac: f64, rng: &mut ChaCha8Rng) -> Task {
         let mut jitter = |x: f64, [lo, hi]: [f64; 2]| {
@@ -259,19 +313,19 @@ impl DifficultyDiscriminator {
         })
     }
 
-    /// P(success) = (tanh DD(U) + 1) / 2.
-    pub fn probability(&self, task: &Task) -> candle_core::Result<f32> {
-        let x = Tensor::new(&[task.features()], &self.device)?;
+    /// P(success) = (tanh DD(U) + 1) / 2, of a task's features (`TaskSet::features`).
+    pub fn probability(&self, features: [f32; 4]) -> candle_core::Result<f32> {
+        let x = Tensor::new(&[features], &self.device)?;
         let z = self.net.forward(&x)?.tanh()?;
         Ok((z.flatten_all()?.to_vec1::<f32>()?[0] + 1.0) / 2.0)
     }
 
-    /// Keeps an outcome (dropping the oldest past the capacity).
-    pub fn record(&mut self, task: &Task, success: bool) {
+    /// Keeps an outcome of a task of these features (dropping the oldest past the capacity).
+    pub fn record(&mut self, features: [f32; 4], success: bool) {
         if self.outcomes.len() == self.capacity {
             self.outcomes.pop_front();
         }
-        self.outcomes.push_back((task.features(), success));
+        self.outcomes.push_back((features, success));
     }
 
     /// `updates` full-buffer Adam steps on the BCE of P; returns the last loss (NaN if empty).
@@ -318,6 +372,7 @@ pub struct Proposal {
 /// Algorithm 1's state: the current type, the discriminator and a random stream.
 pub struct LandAcl {
     config: LandAclConfig,
+    tasks: TaskSet,
     task_type: TaskType,
     dd: DifficultyDiscriminator,
     rng: ChaCha8Rng,
@@ -329,6 +384,7 @@ impl LandAcl {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let dd = DifficultyDiscriminator::new(config.dd_lr, config.dd_buffer, &mut rng)?;
         Ok(Self {
+            tasks: TaskSet::of(&config),
             config,
             task_type: TaskType::Basic,
             dd,
@@ -348,16 +404,16 @@ impl LandAcl {
 
     /// Lines 6-21 of Algorithm 1: draw, randomise, clip, filter by DD.
     pub fn propose(&mut self) -> candle_core::Result<Proposal> {
-        let bounds = self.task_type.bounds();
+        let bounds = self.tasks.bounds(self.task_type);
         let draws = self.config.max_draws.max(1);
         let mut last = None;
         for k in 1..=draws {
-            let task = self.task_type.draw(&mut self.rng).randomized(
+            let task = self.tasks.draw(self.task_type, &mut self.rng).randomized(
                 &bounds,
                 self.config.randomize_std,
                 &mut self.rng,
             );
-            let p = self.dd.probability(&task)?;
+            let p = self.probability(&task)?;
             let proposal = Proposal {
                 task_type: self.task_type,
                 task,
@@ -372,9 +428,14 @@ impl LandAcl {
         Ok(last.expect("at least one draw"))
     }
 
+    /// DD's success probability for `task`.
+    pub fn probability(&self, task: &Task) -> candle_core::Result<f32> {
+        self.dd.probability(self.tasks.features(task))
+    }
+
     /// Records an outcome and trains DD on the recent ones; returns its loss.
     pub fn record(&mut self, task: &Task, success: bool) -> candle_core::Result<f32> {
-        self.dd.record(task, success);
+        self.dd.record(self.tasks.features(task), success);
         self.dd.train(self.config.dd_updates)
     }
 
@@ -387,7 +448,7 @@ impl LandAcl {
 
     /// The test task: the current type's critical difficulty.
     pub fn test_task(&self) -> Task {
-        self.task_type.critical()
+        self.tasks.critical(self.task_type)
     }
 
     /// Scores a capability test of `successes` successes; moves to the next type when passed.
@@ -402,31 +463,34 @@ impl LandAcl {
         passed
     }
 
-    /// The discriminator.
-    pub fn discriminator(&self) -> &DifficultyDiscriminator {
-        &self.dd
+    /// The task types it draws from.
+    pub fn tasks(&self) -> &TaskSet {
+        &self.tasks
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::Path;
 
     #[test]
     fn task_types_follow_sitl_ranges_and_critical_is_the_upper_end() {
-        let basic = TaskType::Basic.bounds();
+        let tasks = TaskSet::paper();
+        let basic = tasks.bounds(TaskType::Basic);
         assert_eq!(basic.v_ugv_m_s, [0.2, 1.0]);
         assert_eq!(basic.a_ugv_m_s2, [0.0, 0.0]);
-        assert_eq!(TaskType::Frontier.critical().wind_max_m_s, 0.3);
-        assert_eq!(TaskType::Default.critical().omega_ugv_rad_s, 0.3);
-        let spec = TaskType::Default.critical().episode(5);
+        assert_eq!(tasks.critical(TaskType::Frontier).wind_max_m_s, 0.3);
+        assert_eq!(tasks.critical(TaskType::Default).omega_ugv_rad_s, 0.3);
+        let critical = tasks.critical(TaskType::Default);
+        let spec = tasks.episode(TaskType::Default, &critical, 5);
         assert_eq!(spec.ugv_speed_m_s, 1.0);
         assert_eq!(spec.ugv_accel_max_m_s2, 0.2);
         assert_eq!(spec.wind.max_speed_m_s, 0.0);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         for _ in 0..100 {
-            let t = TaskType::Default.draw(&mut rng).randomized(
-                &TaskType::Default.bounds(),
+            let t = tasks.draw(TaskType::Default, &mut rng).randomized(
+                &tasks.bounds(TaskType::Default),
                 0.5,
                 &mut rng,
             );
@@ -441,30 +505,22 @@ mod tests {
     fn discriminator_learns_that_fast_ugvs_fail() {
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let mut dd = DifficultyDiscriminator::new(1e-2, 200, &mut rng).unwrap();
-        for i in 0..200 {
-            let v = 0.2 + 0.8 * (i as f64 / 199.0);
-            dd.record(
-                &Task {
-                    v_ugv_m_s: v,
-                    a_ugv_m_s2: 0.0,
-                    omega_ugv_rad_s: 0.0,
-                    wind_max_m_s: 0.0,
-                },
-                v < 0.6,
-            );
-        }
-        let first = dd.train(1).unwrap();
-        let last = dd.train(300).unwrap();
-        assert!(last < 0.5 * first, "loss {first} -> {last}");
-        let p = |v| {
-            dd.probability(&Task {
+        let features = |v| {
+            TaskSet::paper().features(&Task {
                 v_ugv_m_s: v,
                 a_ugv_m_s2: 0.0,
                 omega_ugv_rad_s: 0.0,
                 wind_max_m_s: 0.0,
             })
-            .unwrap()
         };
+        for i in 0..200 {
+            let v = 0.2 + 0.8 * (i as f64 / 199.0);
+            dd.record(features(v), v < 0.6);
+        }
+        let first = dd.train(1).unwrap();
+        let last = dd.train(300).unwrap();
+        assert!(last < 0.5 * first, "loss {first} -> {last}");
+        let p = |v| dd.probability(features(v)).unwrap();
         assert!(
             p(0.3) > 0.8 && p(0.9) < 0.2,
             "P(0.3) {} P(0.9) {}",
@@ -507,7 +563,7 @@ mod tests {
         assert_eq!(acl.task_type(), TaskType::Basic);
         assert!(acl.finish_test(2));
         assert_eq!(acl.task_type(), TaskType::Default);
-        assert_eq!(acl.test_task(), TaskType::Default.critical());
+        assert_eq!(acl.test_task(), acl.tasks().critical(TaskType::Default));
         acl.finish_test(3);
         acl.finish_test(3);
         assert_eq!(acl.task_type(), TaskType::Frontier);
@@ -523,5 +579,61 @@ mod tests {
         };
         assert_eq!(run(4), run(4));
         assert_ne!(run(4), run(5));
+    }
+
+    #[test]
+    fn the_papers_task_set_gives_every_type_the_frontier_episode_of_before() {
+        let tasks = TaskSet::paper();
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for t in TaskType::ALL {
+            let task = tasks.draw(t, &mut rng);
+            let (v, a, w, wind) = (
+                task.v_ugv_m_s,
+                task.a_ugv_m_s2,
+                task.omega_ugv_rad_s,
+                task.wind_max_m_s,
+            );
+            assert_eq!(
+                tasks.episode(t, &task, 11),
+                Scenario::task(v, a, w, wind).sample(11)
+            );
+        }
+    }
+
+    #[test]
+    fn a_frontier_file_widens_the_frontier_alone() {
+        let wide = Path::new(env!("CARGO_MANIFEST_DIR")).join("../curriculum/frontier-wide.toml");
+        let config = LandAclConfig {
+            frontier: Some(ScenarioFile::load(&wide).unwrap()),
+            ..LandAclConfig::default()
+        };
+        let tasks = TaskSet::of(&config);
+        assert_eq!(tasks.bounds(TaskType::Frontier).v_ugv_m_s, [0.2, 4.5]);
+        assert_eq!(tasks.bounds(TaskType::Frontier).wind_max_m_s, [0.0, 3.0]);
+        assert_eq!(tasks.critical(TaskType::Frontier).a_ugv_m_s2, 0.5);
+        assert_eq!(
+            tasks.bounds(TaskType::Basic),
+            TaskSet::paper().bounds(TaskType::Basic)
+        );
+        // A Frontier episode is the file's, with the task's four parameters.
+        let task = tasks.critical(TaskType::Frontier);
+        let spec = tasks.episode(TaskType::Frontier, &task, 3);
+        assert_eq!(spec.ugv_speed_m_s, 4.5);
+        assert_eq!(spec.ugv_top_speed_m_s, Some(5.0));
+        assert_eq!(spec.time_limit_s, 60.0);
+        assert_eq!(spec.setpoint_delay_s, 0.1);
+        // A basic one stays the paper's.
+        let basic = tasks.critical(TaskType::Basic);
+        let spec = tasks.episode(TaskType::Basic, &basic, 3);
+        assert_eq!(spec.time_limit_s, Scenario::frontier().time_limit_s);
+        // The discriminator's inputs are scaled by the widest type: the file's 4.5 m/s is 1.
+        assert_eq!(tasks.features(&task)[0], 1.0);
+        assert_eq!(tasks.features(&basic)[0], (1.0 / 4.5) as f32);
+        // The parameters name the file and read it back.
+        let text = toml::to_string(&config).unwrap();
+        assert!(text.contains("frontier-wide.toml"), "{text}");
+        assert_eq!(toml::from_str::<LandAclConfig>(&text).unwrap(), config);
+        let missing = toml::from_str::<LandAclConfig>("frontier = \"nowhere.toml\"").unwrap_err();
+        assert!(missing.to_string().contains("nowhere.toml"), "{missing}");
     }
 }

@@ -15,6 +15,7 @@
 pub mod baseline;
 pub mod env;
 pub mod evaluate;
+pub mod file_param;
 pub mod land_acl;
 pub mod learner;
 pub mod nets;

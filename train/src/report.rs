@@ -387,7 +387,7 @@ mod tests {
             episode: 12,
             phase: Phase::Train,
             task_type: TaskType::Basic,
-            task: TaskType::Basic.critical(),
+            task: crate::land_acl::TaskSet::paper().critical(TaskType::Basic),
             probability: 0.5,
             draws: 2,
             episode_return: -42.5,

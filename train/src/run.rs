@@ -20,7 +20,7 @@ use crate::baseline::PidParams;
 use crate::env::{EnvError, EnvParams, LandingEnv, RewardParams, Step, PRIVILEGED_LEN};
 use crate::evaluate::EvaluateError;
 use crate::evaluate::{PidPilot, Pilot};
-use crate::land_acl::{LandAcl, LandAclConfig, Proposal, Task, TaskType};
+use crate::land_acl::{LandAcl, LandAclConfig, Proposal, Task, TaskSet, TaskType};
 use crate::learner::{Algo, BurstLosses, Learner, Schedule};
 use crate::nets::ExportLayerError;
 use crate::replay::{NStep, ReplayBuffer};
@@ -504,6 +504,8 @@ pub struct Trial {
     /// Each env's episode so far, folded into the replay's n-step transitions.
     returns: Vec<NStep>,
     acl: Option<LandAcl>,
+    /// The task types episodes are drawn from (Land-ACL's, or the Frontier's without it).
+    tasks: TaskSet,
     replay_rng: ChaCha8Rng,
     task_rng: ChaCha8Rng,
     episode_rng: ChaCha8Rng,
@@ -584,6 +586,7 @@ impl Trial {
             learner,
             replay: buffer(),
             acl,
+            tasks: TaskSet::of(&config.land_acl),
             replay_rng: stream(seed, STREAM_REPLAY),
             task_rng: stream(seed, STREAM_CURRICULUM_TASKS),
             episode_rng: stream(seed, STREAM_EPISODES),
@@ -682,7 +685,8 @@ impl Trial {
     /// Starts an episode of the proposed task in env `i`.
     fn start(&mut self, i: usize, phase: Phase, proposal: Proposal) {
         let seed = self.episode_rng.next_u64();
-        let obs = self.envs.reset(i, &proposal.task.episode(seed), seed);
+        let episode = self.tasks.episode(proposal.task_type, &proposal.task, seed);
+        let obs = self.envs.reset(i, &episode, seed);
         let critic_obs = self.critic_obs(i, &obs);
         self.learner.observe(&critic_obs);
         self.pids[i].reset();
@@ -709,7 +713,7 @@ impl Trial {
                 let task = acl.test_task();
                 let proposal = Proposal {
                     task_type: acl.task_type(),
-                    probability: acl.discriminator().probability(&task)?,
+                    probability: acl.probability(&task)?,
                     task,
                     draws: 0,
                 };
@@ -723,7 +727,7 @@ impl Trial {
                     Some(acl) => acl.propose()?,
                     None => Proposal {
                         task_type: TaskType::Frontier,
-                        task: TaskType::Frontier.draw(&mut self.task_rng),
+                        task: self.tasks.draw(TaskType::Frontier, &mut self.task_rng),
                         probability: f32::NAN,
                         draws: 0,
                     },
@@ -955,9 +959,10 @@ impl Trial {
             .as_ref()
             .map_or(TaskType::Frontier, |a| a.task_type());
         for _ in 0..n {
-            let task = TaskType::Frontier.draw(&mut rng);
+            let task = self.tasks.draw(TaskType::Frontier, &mut rng);
             let seed = rng.next_u64();
-            let mut obs = self.envs.reset(0, &task.episode(seed), seed);
+            let episode = self.tasks.episode(TaskType::Frontier, &task, seed);
+            let mut obs = self.envs.reset(0, &episode, seed);
             let mut critic_obs = self.critic_obs(0, &obs);
             self.learner.observe(&critic_obs);
             self.pids[0].reset();

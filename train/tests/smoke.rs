@@ -1,6 +1,7 @@
 //! Smoke runs of every learner on the real environment (camera + LVS + world) with a tiny
 //! budget, and the same seed giving the same trial bit for bit.
 
+use train::land_acl::TaskSet;
 use train::learner::Algo;
 use train::run::{Curriculum, Demos, EpisodeRecord, Phase, TrainConfig, Trial};
 
@@ -48,7 +49,7 @@ fn check(records: &[EpisodeRecord], curriculum: Curriculum) {
             // A capability test after each training episode, at the critical difficulty.
             assert_eq!(records.iter().filter(|r| r.phase == Phase::Test).count(), 2);
             let test = records.iter().find(|r| r.phase == Phase::Test).unwrap();
-            assert_eq!(test.task, test.task_type.critical());
+            assert_eq!(test.task, TaskSet::paper().critical(test.task_type));
         }
         Curriculum::None => assert!(train.iter().all(|r| r.dd_loss.is_nan())),
     }

@@ -295,13 +295,25 @@ impl Scenario {
     /// One curriculum task U = (v_ugv, a_ugv, omega_ugv, v_wind): `frontier` with those four
     /// fixed. `omega_ugv` is signed (positive clockwise seen from above).
     pub fn task(v_ugv_m_s: f64, a_ugv_m_s2: f64, omega_ugv_rad_s: f64, v_wind_m_s: f64) -> Self {
+        Self::frontier().with_task(v_ugv_m_s, a_ugv_m_s2, omega_ugv_rad_s, v_wind_m_s)
+    }
+
+    /// This scenario with a curriculum task's four parameters fixed (named `task`); the rest
+    /// (start pose, gusts, delay, light, ...) stays drawn from its ranges.
+    pub fn with_task(
+        &self,
+        v_ugv_m_s: f64,
+        a_ugv_m_s2: f64,
+        omega_ugv_rad_s: f64,
+        v_wind_m_s: f64,
+    ) -> Self {
         Self {
             name: "task".into(),
             ugv_speed_m_s: Range::fixed(v_ugv_m_s),
             ugv_accel_m_s2: Range::fixed(a_ugv_m_s2),
             ugv_turn_rate_rad_s: Range::fixed(omega_ugv_rad_s),
             wind_max_speed_m_s: Range::fixed(v_wind_m_s),
-            ..Self::frontier()
+            ..self.clone()
         }
     }
 
