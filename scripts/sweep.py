@@ -85,7 +85,9 @@ def train_trial(config):
            "--config", str(trial_dir / "config.toml"), "--out", str(run_dir), "--progress-json"]
     stderr_path = trial_dir / "train.stderr"
     with open(stderr_path, "w") as stderr:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True, preexec_fn=die_with_parent)
+        # Inside the repository (where it exists on this node) train records its commit in the policy.
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True, preexec_fn=die_with_parent,
+                                cwd=ROOT if ROOT.is_dir() else None)
         try:
             recent = collections.deque(maxlen=20)
             done, metrics = None, {}
