@@ -16,7 +16,6 @@ import uav_ugv_landing
 from conftest import ROOT
 
 ROLLOUT_BIN = os.environ.get("ROLLOUT_BIN", str(ROOT / "target" / "debug" / "examples" / "rollout"))
-SHIPPED_POLICY = ROOT / "models" / "land-acl-td3.onnx"
 
 
 def actions(seed, n):
@@ -78,10 +77,15 @@ def test_the_vector_env_steps_n_envs_as_the_single_envs_do_and_autoresets():
     assert not (terminated | truncated).all()
 
 
-def test_the_shipped_policy_lands_through_the_package():
-    policy = uav_ugv_landing.Policy(SHIPPED_POLICY)
-    env = uav_ugv_landing.LandingEnv(scenario="a", policy=SHIPPED_POLICY)
-    assert env.fields[-1] == "marker_unseen_s"  # the contract's lvs9_track, not the preset's layout
+@pytest.mark.parametrize("name, last_field", [
+    ("land-acl-td3.onnx", "velocity_down_m_s_prev2"),  # lvs9_alt_vel_h3, learned from scratch
+    ("land-acl-td3-pid-demos.onnx", "marker_unseen_s"),  # lvs9_track: the contract's, not the preset's
+])
+def test_the_shipped_policies_land_through_the_package_on_their_contracts_layout(name, last_field):
+    path = ROOT / "models" / name
+    policy = uav_ugv_landing.Policy(path)
+    env = uav_ugv_landing.LandingEnv(scenario="a", policy=path)
+    assert env.fields[-1] == last_field
     obs, _ = env.reset(seed=0)
     for _ in range(400):
         obs, reward, terminated, truncated, info = env.step(policy(obs))
