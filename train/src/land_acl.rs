@@ -168,23 +168,18 @@ impl TaskSet {
             })
     }
 
-    /// The type's scenario.
-    pub fn scenario(&self, task_type: TaskType) -> Scenario {
-        match task_type {
-            TaskType::Basic => Scenario::basic(),
-            TaskType::Default => Scenario::default_task(),
-            TaskType::Frontier => self.frontier.clone(),
-        }
-    }
-
     /// The type's parameter ranges, from its scenario.
     pub fn bounds(&self, task_type: TaskType) -> TaskBounds {
-        let s = self.scenario(task_type);
-        TaskBounds {
+        let of = |s: &Scenario| TaskBounds {
             v_ugv_m_s: s.ugv_speed_m_s.into(),
             a_ugv_m_s2: s.ugv_accel_m_s2.into(),
             omega_ugv_rad_s: s.ugv_turn_rate_rad_s.into(),
             wind_max_m_s: s.wind_max_speed_m_s.into(),
+        };
+        match task_type {
+            TaskType::Basic => of(&Scenario::basic()),
+            TaskType::Default => of(&Scenario::default_task()),
+            TaskType::Frontier => of(&self.frontier),
         }
     }
 
@@ -231,16 +226,17 @@ impl TaskSet {
     /// The discriminator's input: each parameter over its largest value in any type (|omega|:
     /// the turn direction flips during the episode anyway).
     pub fn features(&self, task: &Task) -> [f32; 4] {
-        let largest = |range: fn(&TaskBounds) -> [f64; 2]| {
-            TaskType::ALL
+        let all = TaskType::ALL.map(|t| self.bounds(t));
+        let scale = |x: f64, range: fn(&TaskBounds) -> [f64; 2]| {
+            let largest = all
                 .iter()
-                .map(|&t| {
-                    let [lo, hi] = range(&self.bounds(t));
+                .map(|b| {
+                    let [lo, hi] = range(b);
                     lo.abs().max(hi.abs())
                 })
-                .fold(1e-9, f64::max)
+                .fold(1e-9, f64::max);
+            (x / largest) as f32
         };
-        let scale = |x: f64, range| (x / largest(range)) as f32;
         [
             scale(task.v_ugv_m_s, |b| b.v_ugv_m_s),
             scale(task.a_ugv_m_s2, |b| b.a_ugv_m_s2),
