@@ -6,7 +6,8 @@
 //! flies). The snapshot that lands most of them, the lowest
 //! mean landing distance breaking a tie and the later snapshot a second tie (the one trained
 //! longer), becomes the trial's policy instead of its last actor; the last actor is always a
-//! candidate.
+//! candidate. A snapshot's flights stop as soon as it can no longer land as many as the best
+//! one before it: the choice is the one all flights would make.
 //!
 //! The flights run on a thread of their own while training goes on (a lone run leaves the
 //! second core idle); they see only the snapshot, so the choice is the same bit for bit
@@ -111,7 +112,8 @@ pub struct Validation {
     pub episode: usize,
     /// Flights that landed on the marker.
     pub landed: usize,
-    /// Flights flown.
+    /// Flights flown: all of the validation set's, or fewer where the snapshot could no
+    /// longer land as many as the best one before it (it is then not chosen).
     pub flights: usize,
     /// Mean horizontal distance from the marker over the landed flights, m (NaN: none).
     pub mean_landing_distance_m: f64,
@@ -165,6 +167,7 @@ impl Selector {
                 .zip(set)
                 .map(|(k, (scenario, n))| (scenario, n, seed ^ (0x5e1ec7 * k)))
                 .collect();
+            let total: usize = set.iter().map(|(_, n, _)| n).sum();
             let mut selected = Selected {
                 snapshots: Vec::new(),
                 best: None,
@@ -176,9 +179,17 @@ impl Selector {
                 let runtime = policy::Policy::from_bytes(&bytes, Path::new("snapshot.onnx"))
                     .map_err(|e| pilot(e.to_string()))?;
                 let mut pilot = PolicyPilot(runtime);
+                // A snapshot that can no longer land as many flights as the best one so far
+                // cannot beat it: its flights stop there.
+                let to_beat = selected
+                    .best
+                    .map_or(0, |best| selected.snapshots[best].0.landed);
                 let (mut landed, mut distance_m, mut flown) = (0usize, 0.0, 0usize);
-                for (scenario, n, seed) in &set {
+                'flights: for (scenario, n, seed) in &set {
                     for i in 0..*n {
+                        if landed + (total - flown) < to_beat {
+                            break 'flights;
+                        }
                         let trial = fly_trial(
                             &mut env,
                             &mut pilot,
@@ -234,6 +245,56 @@ impl Selector {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use policy::onnx::{Activation, Dense};
+    use sitl::world::Range;
+
+    /// An actor that ignores its observation: the constant action tanh(`bias`).
+    fn constant(n_obs: usize, bias: [f32; 3]) -> Mlp {
+        let dense = Dense::new(
+            vec![0.0; 3 * n_obs],
+            bias.to_vec(),
+            n_obs,
+            3,
+            Activation::Tanh,
+        );
+        Mlp {
+            layers: vec![dense.unwrap()],
+        }
+    }
+
+    #[test]
+    fn a_snapshot_that_can_no_longer_beat_the_best_stops_flying_and_the_choice_stands() {
+        // A UGV parked under the UAV, and one parked 5 m away: straight down lands on the
+        // first only.
+        let parked = |north_m: f64| Scenario {
+            name: format!("parked {north_m} m"),
+            ugv_speed_m_s: Range::fixed(0.0),
+            ugv_speed_limits_m_s: Range::new(0.0, 1.0),
+            ugv_start_north_m: Range::fixed(north_m),
+            ugv_start_east_m: Range::fixed(0.0),
+            ugv_start_heading_rad: Range::fixed(0.0),
+            ..Scenario::basic()
+        };
+        let env = EnvParams::default();
+        let set = vec![(parked(0.0), 2), (parked(5.0), 2)];
+        let selector = Selector::start(&env, env.contract(Default::default()), set, 7).unwrap();
+        let n_obs = env.layout.n_values();
+        let down = constant(n_obs, [0.0, 0.0, 1.0]);
+        // Down and east at tanh(3) x 2 m/s: it lands on neither.
+        let astray = constant(n_obs, [0.0, 3.0, 1.0]);
+        selector.validate(1, down.clone());
+        selector.validate(2, astray);
+        selector.validate(3, down);
+        let selected = selector.finish().unwrap();
+        let flown: Vec<(usize, usize)> = selected
+            .snapshots
+            .iter()
+            .map(|(v, _)| (v.landed, v.flights))
+            .collect();
+        // The second snapshot stops after its third miss: one flight left cannot make two.
+        assert_eq!(flown, [(2, 4), (0, 3), (2, 4)]);
+        assert_eq!(selected.best, Some(2), "the later of two equal snapshots");
+    }
 
     fn v(episode: usize, landed: usize, distance_m: f64) -> Validation {
         Validation {
