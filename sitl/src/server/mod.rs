@@ -363,6 +363,9 @@ impl Server {
         let e = &mut self.episode;
         let view = VehicleView::of(&e.world);
         let (setpoint, armed) = e.autopilot.update(&view, &self.params, dt_s);
+        if e.autopilot.mode() == FlightMode::Offboard {
+            e.world.start_ugv();
+        }
         apply_params(&self.params, e.world.control_params_mut());
         e.world.step(&setpoint, armed, dt_s);
         self.boot_s += dt_s;

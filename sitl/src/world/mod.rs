@@ -600,9 +600,17 @@ impl World {
         self.wind.command_offset_ned_m_s()
     }
 
-    /// Set once the UAV first reached the UGV start altitude; the UGV drives from then on.
+    /// Set once the UAV first reached the UGV start altitude, or [`World::start_ugv`] was
+    /// called; the UGV drives from then on.
     pub fn ugv_started(&self) -> bool {
         self.ugv_start_step.is_some()
+    }
+
+    /// Starts the UGV now, if the UAV has not reached the start altitude yet: the landing
+    /// begins (sitl: the autopilot flies OFFBOARD), as it begins in training once the UGV
+    /// starts.
+    pub fn start_ugv(&mut self) {
+        self.ugv_start_step.get_or_insert(self.steps);
     }
 
     /// The episode's end, once judged.
@@ -722,6 +730,23 @@ mod tests {
         // Holding position: no drift, no episode end yet.
         assert!((world.uav().position_ned_m - Vector3::new(0.0, 0.0, -3.6)).norm() < 0.1);
         assert!(world.episode_end().is_none());
+    }
+
+    #[test]
+    fn a_landing_begun_below_the_start_altitude_starts_the_ugv_and_is_judged() {
+        let mut world = world("a", 2);
+        let climb = TrajectorySetpoint::hold_position(Vector3::new(0.0, 0.0, -3.6), 0.0);
+        while -world.uav().position_ned_m.z < 3.0 {
+            world.step(&climb, true, CONTROL_DT_S);
+        }
+        assert!(!world.ugv_started());
+        world.start_ugv();
+        let descend = TrajectorySetpoint::velocity(Vector3::new(0.0, 0.0, 1.0), f64::NAN);
+        fly(&mut world, &descend, 1.0);
+        assert!(world.ugv().speed_m_s > 0.5, "the UGV drives");
+        fly(&mut world, &descend, 4.0);
+        let end = world.episode_end().expect("the touchdown is judged");
+        assert_eq!(end.reason, EndReason::LandedOnGround);
     }
 
     #[test]
