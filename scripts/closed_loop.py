@@ -4,7 +4,8 @@ sitl's verdicts summarised as evaluate's Table 4 (success rate, landing distance
 with `evaluate` on the same scenario. Extra arguments after `--` go to sitl (e.g. faults).
 
     scripts/closed_loop --scenario b|FILE.toml --flights 20 [--first-seed 0] [--speed 2] [--policy FILE]
-        [--out DIR] [--instance I] [-- --link-loss 0.1 --link-latency-ms 50]
+        [--out DIR] [--instance I] [--companion-arg=--telemetry-rate-hz=0]
+        [-- --link-loss 0.1 --link-latency-ms 50]
 """
 
 import argparse
@@ -33,7 +34,7 @@ def fly(args, seed, out_dir):
             companion_stdout = subprocess.run(
                 [str(TARGET / "companion"), "--mavlink", f"udpin:127.0.0.1:{14540 + args.instance}",
                  "--camera", f"udp:127.0.0.1:{5600 + args.instance}", "--policy", str(args.policy),
-                 "--log-dir", str(out_dir)],
+                 "--log-dir", str(out_dir), *args.companion_args],
                 stdout=subprocess.PIPE, stderr=err, text=True, timeout=300).stdout
         # An episode the companion left unfinished (it exited in the air) never ends: no verdict.
         sitl.wait(timeout=60)
@@ -60,6 +61,9 @@ def main():
                         help="PX4 SITL instance (ports), so runs can go side by side")
     parser.add_argument("--policy", type=Path, default=ROOT / "models" / "land-acl-td3.onnx")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "closed_loop")
+    parser.add_argument("--companion-arg", dest="companion_args", action="append", default=[],
+                        metavar="ARG", help="one more companion argument (repeat for more), "
+                        "e.g. --companion-arg=--telemetry-rate-hz=0")
     parser.add_argument("sitl_args", nargs="*", help="after --: more sitl arguments")
     args = parser.parse_args()
     if args.flights < 1:

@@ -240,6 +240,9 @@ def test_dry_run_runs_the_pipeline_and_sends_no_setpoint_or_command(start_sitl, 
     assert summary["frames_processed"] >= 5, summary
     assert summary["latency"]["median_us"] > 0
     assert summary["armed"] is False
+    rates_hz = summary["telemetry_rates_hz"]
+    assert 8 <= rates_hz["distance_sensor"] <= 12 and 25 <= rates_hz["local_position_ned"] <= 35, \
+        f"a dry run leaves PX4's onboard rates (10 and 30 Hz): {rates_hz}"
     assert "would send this setpoint" in c.stderr()
     time.sleep(0.5)  # sitl flushes its tlog every 250 ms
     s.close()
@@ -422,6 +425,8 @@ def test_the_policy_lands_on_the_moving_ugv(start_sitl, start_companion, tmp_pat
         assert rc == 0 and summary["outcome"] == "landed", (flight, c.stderr()[-3000:])
         assert event["outcome"] == "success" and event["reason"] == "landed_on_marker", flight
         assert event["landing_distance_m"] <= 0.8, flight
+        rates_hz = summary["telemetry_rates_hz"]
+        assert min(rates_hz.values()) >= 45, f"the flight asked for 50 Hz and got {rates_hz}"
 
 
 def test_the_landing_picture_draws_the_saved_frames_with_their_marker_box(start_sitl, start_companion, tmp_path):

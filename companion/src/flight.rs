@@ -21,7 +21,9 @@ use lvs::lens::Calibration;
 use lvs::marker::MARKER_SIDE_M;
 use lvs::state::StateParams;
 use lvs::{DetectorParams, LandingVisionSystem, MarkerTemplate};
-use mavlink::dialects::common::{MavLandedState, MavMessage};
+use mavlink::dialects::common::{
+    MavLandedState, MavMessage, DISTANCE_SENSOR_DATA, LOCAL_POSITION_NED_DATA,
+};
 use mavlink::MAVLinkV2MessageRaw;
 use mavwire::signing::SigningArgs;
 use serde::Serialize;
@@ -29,7 +31,7 @@ use serde::Serialize;
 use crate::address::MavlinkAddress;
 use crate::camera::{CameraFrame, CameraSource};
 use crate::control::ControlStep;
-use crate::link::{Link, LinkCounts, LinkError, Px4Mode, Telemetry, Tlog};
+use crate::link::{Link, LinkCounts, LinkError, Px4Mode, Streams, Telemetry, Tlog};
 use crate::offboard::{velocity_setpoint, Offboard};
 use crate::supervisor::{
     AbortAction, Cadence, Decision, FlightConfig, Inputs, PolicyAction, PolicyOutput, Stop,
@@ -91,6 +93,10 @@ pub struct FlyArgs {
     /// The autopilot is lost after this long without any message from it, seconds [default: 3].
     #[arg(long)]
     pub autopilot_timeout_s: Option<f64>,
+    /// Preflight asks the autopilot for the rangefinder and velocity at this rate, Hz; 0 keeps
+    /// its rates [default: 50].
+    #[arg(long)]
+    pub telemetry_rate_hz: Option<f64>,
     /// Connect, check everything, run the pipeline and log the setpoints it would send; never
     /// arm, change the mode or send a setpoint or command.
     #[arg(long)]
@@ -155,7 +161,8 @@ impl FlyArgs {
             max_altitude_m,
             max_distance_m,
             max_flight_s,
-            dry_run_s
+            dry_run_s,
+            telemetry_rate_hz
         );
         if let Some(v) = self.autopilot_timeout_s {
             c.link.autopilot_timeout_s = v;
@@ -219,6 +226,9 @@ pub struct Summary {
     pub messages_sent: u64,
     /// What the link received and dropped (strangers, bad signatures, malformed frames).
     pub link: LinkCounts,
+    /// The rates the observation's telemetry arrived at, Hz: in a flight from its request
+    /// ([`FlightConfig::telemetry_rate_hz`]) to the end, in a dry run over the run.
+    pub telemetry_rates_hz: Option<Streams<f64>>,
 }
 
 impl Summary {
@@ -401,6 +411,10 @@ fn landed_name(t: &Telemetry) -> Option<String> {
     })
 }
 
+/// How long the setpoint stream runs before the flight asks for OFFBOARD, seconds of autopilot
+/// time (two of the stream's resends; PX4 wants a live stream, MAVSDK asks after one setpoint).
+const OFFBOARD_PRIME_S: f64 = 0.1;
+
 /// The running flight: everything the state machine uses.
 struct Flight {
     config: FlightConfig,
@@ -417,6 +431,8 @@ struct Flight {
     /// How long each acquisition took, µs.
     acquisitions_us: Vec<u64>,
     setpoint_bytes: MAVLinkV2MessageRaw,
+    /// Autopilot time and telemetry counts where `telemetry_rates_hz` is counted from.
+    streams_since: Option<(f64, Streams<u64>)>,
 }
 
 /// What one processed period gave.
@@ -670,11 +686,68 @@ impl Flight {
             landed_state: landed_name(&t),
             messages_sent: self.link.sent(),
             link: self.link.counts(),
+            telemetry_rates_hz: self.streams_since.and_then(|(since_s, since)| {
+                let span_s = t.autopilot_time_s? - since_s;
+                let rate_hz = |n: u64, n0: u64| (n - n0) as f64 / span_s;
+                (span_s > 0.0).then(|| Streams {
+                    distance_sensor: rate_hz(t.received.distance_sensor, since.distance_sensor),
+                    local_position_ned: rate_hz(
+                        t.received.local_position_ned,
+                        since.local_position_ned,
+                    ),
+                })
+            }),
         }
+    }
+
+    /// What the offboard stream flies before the supervisor decides: the policy's velocity
+    /// within PX4's limits, or none (hover) for a failed action.
+    fn streamed_velocity(&self, p: &Period) -> [f32; 3] {
+        match p.action {
+            Ok(a) => self.config.limits.clamp(a.velocity_ned_m_s),
+            Err(()) => [0.0; 3],
+        }
+    }
+
+    fn count_streams_from_now(&mut self) {
+        let t = self.link.telemetry();
+        self.streams_since = Some((t.autopilot_time_s.unwrap_or(0.0), t.received));
+    }
+
+    /// Asks for the rangefinder and velocity at `telemetry_rate_hz`. A refusal only warns: the
+    /// flight goes on with older readings than training's.
+    fn request_telemetry_rates(&mut self) {
+        let rate_hz = self.config.telemetry_rate_hz;
+        if rate_hz > 0.0 {
+            let results = [
+                (
+                    "DISTANCE_SENSOR",
+                    self.link.set_message_rate::<DISTANCE_SENSOR_DATA>(rate_hz),
+                ),
+                (
+                    "LOCAL_POSITION_NED",
+                    self.link
+                        .set_message_rate::<LOCAL_POSITION_NED_DATA>(rate_hz),
+                ),
+            ];
+            for (message, result) in results {
+                match result {
+                    Ok(()) => tracing::info!(message, rate_hz, "telemetry rate set"),
+                    Err(e) => tracing::warn!(
+                        message,
+                        rate_hz,
+                        error = %e,
+                        "telemetry rate not set: the observation reads older values than in training"
+                    ),
+                }
+            }
+        }
+        self.count_streams_from_now();
     }
 
     fn dry_run(&mut self) -> anyhow::Result<Summary> {
         self.enter(Phase::DryRun);
+        self.count_streams_from_now();
         let started_s = self.autopilot_time_s();
         let wall_cap = Instant::now() + Duration::from_secs_f64(self.config.dry_run_s * 4.0 + 10.0);
         let limits = self.config.limits;
@@ -708,6 +781,7 @@ impl Flight {
 
     fn fly(&mut self) -> anyhow::Result<Summary> {
         let c = self.config.clone();
+        self.request_telemetry_rates();
         self.enter(Phase::Arm);
         let t = self.link.telemetry();
         let global = t.global_position.context(
@@ -753,19 +827,32 @@ impl Flight {
             }
         };
         self.enter(Phase::StartOffboard);
-        let first_velocity = match first.action {
-            Ok(a) => c.limits.clamp(a.velocity_ned_m_s),
-            Err(()) => [0.0; 3],
-        };
         let offboard = Offboard::new(Arc::clone(&self.link));
-        offboard.set_velocity_ned(first_velocity)?;
-        if let Err(e) = offboard.start(Duration::from_secs_f64(c.offboard_confirm_s)) {
+        offboard.set_velocity_ned(self.streamed_velocity(&first))?;
+        offboard.start_streaming()?;
+        // PX4 takes OFFBOARD only from a vehicle that already receives setpoints: the policy
+        // goes on flying the frames (PX4 holds) while the stream primes.
+        while self.autopilot_time_s() < first.t_s + OFFBOARD_PRIME_S {
+            if let Err(e) = self.link.check() {
+                offboard.stop_streaming();
+                return Ok(self.summary("link_lost", e.to_string(), first.t_s));
+            }
+            if let Some(p) = self.next_period()? {
+                let velocity = self.streamed_velocity(&p);
+                offboard.set_velocity_ned(velocity)?;
+                self.end_period(&p, Some(velocity), true)?;
+            }
+        }
+        if let Err(e) = self.link.set_mode(Px4Mode::Offboard) {
             let detail = format!("{e}; {}", self.hand_over(Some(&offboard), Px4Mode::Hold));
             return Ok(self.summary("offboard_failed", detail, first.t_s));
         }
+        // PX4 acknowledges the switch once made; its heartbeat (1 Hz) reports it up to a second
+        // later. Until a heartbeat sent after the acknowledgement arrives, the mode is OFFBOARD
+        // (a heartbeat from before it would read as a switch away).
+        let heartbeats_at_switch = self.link.telemetry().heartbeats_received;
         let started_s = self.autopilot_time_s();
         let mut supervisor = Supervisor::new(c.clone(), started_s);
-        self.drop_waiting_frame();
         self.enter(Phase::Landing);
         loop {
             if let Err(e) = self.link.check() {
@@ -780,7 +867,10 @@ impl Flight {
                 .map_or((0.0, 0.0), |p| (-p.z, p.x.hypot(p.y)));
             let inputs = Inputs {
                 t_s: t.autopilot_time_s.unwrap_or(0.0),
-                mode: t.heartbeat.map_or(Px4Mode::Offboard, |h| h.mode),
+                mode: match t.heartbeat {
+                    Some(h) if t.heartbeats_received > heartbeats_at_switch => h.mode,
+                    _ => Px4Mode::Offboard,
+                },
                 on_ground: t.landed_state == Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND),
                 altitude_m,
                 distance_m,
@@ -1000,6 +1090,7 @@ pub fn run(args: &FlyArgs) -> anyhow::Result<Summary> {
         latencies_us: Vec::new(),
         acquisitions_us: Vec::new(),
         setpoint_bytes: MAVLinkV2MessageRaw::new(),
+        streams_since: None,
     };
     flight.enter(Phase::Preflight);
     let result = flight
@@ -1064,6 +1155,7 @@ mod tests {
             max_distance_m: None,
             max_flight_s: None,
             autopilot_timeout_s: None,
+            telemetry_rate_hz: None,
             dry_run: false,
             dry_run_s: None,
             tlog: None,
@@ -1081,8 +1173,19 @@ mod tests {
         args.marker_lost_abort_s = Some(0.5);
         let e = args.flight_config().unwrap_err().to_string();
         assert!(e.contains("marker_lost_abort_s"), "{e}");
-        std::fs::write(&path, "takeoff_alt_m = \"high\"\n").unwrap();
         args.marker_lost_abort_s = None;
+        assert_eq!(c.telemetry_rate_hz, 50.0);
+        args.telemetry_rate_hz = Some(0.0);
+        assert_eq!(
+            args.flight_config().unwrap().telemetry_rate_hz,
+            0.0,
+            "0 is allowed"
+        );
+        args.telemetry_rate_hz = Some(-10.0);
+        let e = args.flight_config().unwrap_err().to_string();
+        assert!(e.contains("telemetry_rate_hz"), "{e}");
+        args.telemetry_rate_hz = None;
+        std::fs::write(&path, "takeoff_alt_m = \"high\"\n").unwrap();
         let e = args.flight_config().unwrap_err().to_string();
         assert!(e.starts_with("--config") && !e.contains('\n'), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();

@@ -1,7 +1,7 @@
 //! The offboard part (MAVSDK's `plugins/offboard/` in small): keeps streaming the current
-//! velocity setpoint to the autopilot, refuses to start without one ([`OffboardError::NoSetpointSet`]),
-//! switches to OFFBOARD and confirms it from the heartbeat. It owns no socket: it sends through
-//! the [`Link`].
+//! velocity setpoint to the autopilot and refuses to start without one
+//! ([`OffboardError::NoSetpointSet`]). It owns no socket: it sends through the [`Link`]; the
+//! flight asks for OFFBOARD once the stream is live.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -12,7 +12,7 @@ use mavlink::dialects::common::{
 };
 use thiserror::Error;
 
-use crate::link::{Link, LinkError, Px4Mode};
+use crate::link::{Link, LinkError};
 use crate::worker::Worker;
 
 /// type_mask for a velocity-only setpoint in MAV_FRAME_LOCAL_NED: position, acceleration, yaw and
@@ -20,15 +20,11 @@ use crate::worker::Worker;
 pub const VELOCITY_ONLY_TYPE_MASK: u16 = 3527;
 /// The setpoint is resent at least this often (MAVSDK: 20 Hz; PX4 wants > 2 Hz).
 pub const RESEND_PERIOD: Duration = Duration::from_millis(50);
-/// Setpoints streamed before asking for OFFBOARD, so PX4 sees a live signal.
-const PRIME_PERIOD: Duration = Duration::from_millis(300);
 
 #[derive(Debug, Error)]
 pub enum OffboardError {
     #[error("offboard cannot start without a setpoint")]
     NoSetpointSet,
-    #[error("the autopilot did not report OFFBOARD within {0:.1} s")]
-    NotConfirmed(f64),
     #[error(transparent)]
     Link(#[from] LinkError),
 }
@@ -126,8 +122,8 @@ impl Offboard {
         self.shared.streaming.load(Ordering::Relaxed)
     }
 
-    /// Starts streaming, asks for OFFBOARD and waits until the heartbeat reports it.
-    pub fn start(&self, confirm_timeout: Duration) -> Result<(), OffboardError> {
+    /// Starts streaming the setpoint set last.
+    pub fn start_streaming(&self) -> Result<(), OffboardError> {
         if self
             .shared
             .setpoint
@@ -139,16 +135,6 @@ impl Offboard {
         }
         self.shared.send_current()?;
         self.shared.streaming.store(true, Ordering::Relaxed);
-        std::thread::sleep(PRIME_PERIOD);
-        let link = &self.shared.link;
-        link.set_mode(Px4Mode::Offboard)?;
-        let confirmed = link.wait_until(confirm_timeout, |t| {
-            t.heartbeat.is_some_and(|h| h.mode == Px4Mode::Offboard)
-        })?;
-        if confirmed.is_none() {
-            return Err(OffboardError::NotConfirmed(confirm_timeout.as_secs_f64()));
-        }
-        tracing::info!("OFFBOARD confirmed by the autopilot's heartbeat");
         Ok(())
     }
 
@@ -182,7 +168,7 @@ mod tests {
         let link = Link::open(&address, LinkConfig::default(), None, false, None).unwrap();
         let offboard = Offboard::new(Arc::clone(&link));
         assert!(matches!(
-            offboard.start(Duration::from_millis(10)),
+            offboard.start_streaming(),
             Err(OffboardError::NoSetpointSet)
         ));
         assert!(!offboard.is_streaming());

@@ -109,13 +109,16 @@ pub struct FlightConfig {
     pub preflight_frames_s: f64,
     /// How long to wait for the autopilot's first heartbeat, seconds (wall clock).
     pub heartbeat_wait_s: f64,
-    /// OFFBOARD must show in the heartbeat within this long of the request, seconds.
-    pub offboard_confirm_s: f64,
     /// After touchdown, the disarm must show in the heartbeat within this long, seconds.
     pub disarm_timeout_s: f64,
     /// Dry run: how long to run the pipeline, seconds (autopilot time; a replay ends earlier at
     /// its last image).
     pub dry_run_s: f64,
+    /// Preflight asks the autopilot to stream the rangefinder (DISTANCE_SENSOR) and the
+    /// velocity (LOCAL_POSITION_NED) at this rate, Hz; 0 keeps the autopilot's rates. The
+    /// observation reads the newest of each at every frame, and training reads them fresh: at
+    /// PX4's onboard defaults (10 and 30 Hz) they are up to 100 and 33 ms old.
+    pub telemetry_rate_hz: f64,
     pub limits: VelocityLimits,
     pub link: LinkConfig,
 }
@@ -140,9 +143,9 @@ impl Default for FlightConfig {
             min_frame_rate_fraction: 0.9,
             preflight_frames_s: 2.0,
             heartbeat_wait_s: 10.0,
-            offboard_confirm_s: 3.0,
             disarm_timeout_s: 10.0,
             dry_run_s: 10.0,
+            telemetry_rate_hz: 50.0,
             limits: VelocityLimits::default(),
             link: LinkConfig::default(),
         }
@@ -168,7 +171,6 @@ impl FlightConfig {
             ("final_descent_m_s", f64::from(self.final_descent_m_s)),
             ("preflight_frames_s", self.preflight_frames_s),
             ("heartbeat_wait_s", self.heartbeat_wait_s),
-            ("offboard_confirm_s", self.offboard_confirm_s),
             ("dry_run_s", self.dry_run_s),
             ("link.autopilot_timeout_s", self.link.autopilot_timeout_s),
             ("link.command_timeout_s", self.link.command_timeout_s),
@@ -187,6 +189,12 @@ impl FlightConfig {
             return Err(
                 "takeoff_alt_m and reacquire_max_alt_m must stay below max_altitude_m".into(),
             );
+        }
+        if !(self.telemetry_rate_hz.is_finite() && self.telemetry_rate_hz >= 0.0) {
+            return Err(format!(
+                "telemetry_rate_hz must be 0 (the autopilot's rates) or a positive number, not {}",
+                self.telemetry_rate_hz
+            ));
         }
         if !(0.0..=1.0).contains(&self.min_frame_rate_fraction) {
             return Err("min_frame_rate_fraction must be within 0..=1".into());

@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 
 use mavlink::dialects::common::*;
 use mavlink::error::MessageReadError;
-use mavlink::Message;
+use mavlink::{Message, MessageData};
 use mavwire::px4::{
     unix_us, CustomMode, AUTOPILOT_COMPONENT_ID, FORCE_ARM_DISARM_MAGIC,
     ONBOARD_COMPUTER_COMPONENT_ID,
@@ -33,7 +33,7 @@ use thiserror::Error;
 use crate::address::{Connection, MavlinkAddress, UdpIn};
 use command::{CommandRetry, CommandStep};
 pub use core::{LinkCore, LinkCounts, Received};
-pub use telemetry::{AutopilotHeartbeat, Px4Mode, Telemetry};
+pub use telemetry::{AutopilotHeartbeat, Px4Mode, Streams, Telemetry};
 
 /// HEARTBEAT.base_mode bit: custom mode enabled (DO_SET_MODE param 1).
 const CUSTOM_MODE_ENABLED: f32 = 1.0;
@@ -490,6 +490,16 @@ impl Link {
         self.command_accepted(
             MavCmd::MAV_CMD_NAV_TAKEOFF,
             [0.0, 0.0, 0.0, nan, nan, nan, altitude_amsl_m],
+        )
+    }
+
+    /// MAV_CMD_SET_MESSAGE_INTERVAL: the autopilot streams message `M` at `rate_hz` (PX4 sends
+    /// a sensor's message no faster than the sensor publishes).
+    pub fn set_message_rate<M: MessageData>(&self, rate_hz: f64) -> Result<(), LinkError> {
+        let interval_us = (1e6 / rate_hz) as f32;
+        self.command_accepted(
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            [M::ID as f32, interval_us, 0.0, 0.0, 0.0, 0.0, 0.0],
         )
     }
 

@@ -73,6 +73,13 @@ pub struct AutopilotHeartbeat {
     pub system_status: MavState,
 }
 
+/// The two telemetry streams the observation reads besides the attitude, one `T` each.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Streams<T> {
+    pub distance_sensor: T,
+    pub local_position_ned: T,
+}
+
 /// The newest value of each message the flight logic reads.
 #[derive(Debug, Clone, Default)]
 pub struct Telemetry {
@@ -87,6 +94,10 @@ pub struct Telemetry {
     /// The autopilot's boot time from its newest timestamped message, seconds: the clock of the
     /// flight logic's timers (the simulation's time under `sitl`, as the camera frames').
     pub autopilot_time_s: Option<f64>,
+    /// Messages received of each stream.
+    pub received: Streams<u64>,
+    /// HEARTBEATs received.
+    pub heartbeats_received: u64,
 }
 
 impl Telemetry {
@@ -115,6 +126,7 @@ impl Telemetry {
     pub fn update(&mut self, message: &MavMessage) {
         match message {
             MavMessage::HEARTBEAT(h) => {
+                self.heartbeats_received += 1;
                 self.heartbeat = Some(AutopilotHeartbeat {
                     mode: Px4Mode::from_custom_mode(h.custom_mode),
                     armed: h.base_mode.bits() & SAFETY_ARMED != 0,
@@ -124,10 +136,12 @@ impl Telemetry {
             MavMessage::EXTENDED_SYS_STATE(s) => self.landed_state = Some(s.landed_state),
             MavMessage::LOCAL_POSITION_NED(p) => {
                 self.note_boot_ms(p.time_boot_ms);
+                self.received.local_position_ned += 1;
                 self.local_position = Some(p.clone());
             }
             MavMessage::DISTANCE_SENSOR(d) => {
                 self.note_boot_ms(d.time_boot_ms);
+                self.received.distance_sensor += 1;
                 let valid = d.current_distance < d.max_distance && d.signal_quality != 1;
                 self.range_m = valid.then(|| f32::from(d.current_distance) / 100.0);
             }
