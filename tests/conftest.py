@@ -1,8 +1,8 @@
 """Shared fixtures for the end-to-end tests: start the real `sitl` binary on its own PX4 SITL
 instance (so tests never share ports), talk to it with pymavlink over real UDP, and stop it.
 
-Time: `sitl` runs faster than real time (SPEED); every timeout below is in simulated seconds
-and converted to wall time with `wall()`.
+Time: `sitl` runs faster than real time (SPEED; the landing tests in REAL_TIME); every timeout
+below is in simulated seconds and converted to wall time with `wall()`.
 """
 
 import itertools
@@ -23,6 +23,10 @@ ROOT = Path(__file__).resolve().parent.parent
 SITL_BIN = os.environ.get("SITL_BIN", str(ROOT / "target" / "debug" / "sitl"))
 COMPANION_BIN = os.environ.get("COMPANION_BIN", str(ROOT / "target" / "debug" / "companion"))
 SPEED = 4.0
+# The companion runs on the wall clock, so at SPEED its time per frame weighs four times as much
+# in simulated time as on the vehicle (a debug build's 3 ms is 12 ms). The tests that judge how
+# well a policy lands fly sitl in real time.
+REAL_TIME = 1.0
 # Each test takes a fresh PX4 SITL instance (its own ports); concurrent pytest runs start in
 # different blocks of 40 so they rarely collide.
 _instances = itertools.count(1 + (os.getpid() % 8) * 40)
@@ -38,20 +42,20 @@ OFFBOARD = PX4_MAIN_OFFBOARD << 16
 VELOCITY_ONLY = 3527  # type_mask: use vx, vy, vz; ignore position, acceleration, yaw, yaw rate
 
 
-def wall(sim_s):
-    """Wall seconds for `sim_s` simulated seconds, with slack for a loaded machine."""
-    return sim_s / SPEED * 1.5 + 1.0
+def wall(sim_s, speed=SPEED):
+    """Wall seconds for `sim_s` simulated seconds at `speed`, with slack for a loaded machine."""
+    return sim_s / speed * 1.5 + 1.0
 
 
 class Sitl:
     """A running `sitl` and a pymavlink connection on its onboard link."""
 
-    def __init__(self, instance, args, log_path, connect=True, signing_key=None):
+    def __init__(self, instance, args, log_path, connect=True, signing_key=None, speed=SPEED):
         self.instance = instance
         self.log_path = log_path
         self.events = []
         self._log = open(log_path, "w")
-        cmd = [SITL_BIN, "--instance", str(instance), "--speed", str(SPEED), *args]
+        cmd = [SITL_BIN, "--instance", str(instance), "--speed", str(speed), *args]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._log, text=True)
         threading.Thread(target=self._read_events, daemon=True).start()
         self.mav = None
@@ -200,9 +204,9 @@ def start_sitl(tmp_path):
     """Factory: start_sitl(*args) -> Sitl on a fresh instance; all are stopped at teardown."""
     started = []
 
-    def start(*args, connect=True, signing_key=None):
+    def start(*args, connect=True, signing_key=None, speed=SPEED):
         instance = next(_instances)
-        s = Sitl(instance, list(args), tmp_path / f"sitl-{instance}.log", connect, signing_key)
+        s = Sitl(instance, list(args), tmp_path / f"sitl-{instance}.log", connect, signing_key, speed)
         started.append(s)
         return s
 

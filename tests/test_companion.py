@@ -22,7 +22,7 @@ import pytest
 from onnx import numpy_helper
 from pymavlink import mavutil
 
-from conftest import COMPANION_BIN, HOLD, LAND, OFFBOARD, ROOT, RTL, M, wall
+from conftest import COMPANION_BIN, HOLD, LAND, OFFBOARD, REAL_TIME, ROOT, RTL, M, wall
 from test_policy import assert_one_error_line, export_random
 
 LANDING_POLICY = os.environ.get("LANDING_POLICY", str(ROOT / "models" / "land-acl-td3.onnx"))
@@ -409,16 +409,18 @@ def test_a_gcs_mode_change_is_respected(start_sitl, start_companion, gcs_for, tm
 
 @pytest.mark.parametrize("scenario", ["a", "b"])
 def test_the_policy_lands_on_the_moving_ugv(start_sitl, start_companion, tmp_path, scenario):
-    """The closed loop over real UDP lands the shipped policy on the moving UGV in every seeded
-    flight (evaluate: 100 % in a and b), and both programs report it: the companion exits 0
-    with outcome `landed`, sitl's verdict is a landing on the marker within 0.8 m."""
+    """The closed loop over real UDP, in real time, lands the shipped policy on the moving UGV in
+    every seeded flight (evaluate: 100 % in a and b), and both programs report it: the companion exits 0
+    with outcome `landed`, sitl's verdict is a landing on the marker within 0.8 m. The policy
+    flies every control period from its first sight of the marker on, through the switch to
+    OFFBOARD (waiting there for PX4's 1 Hz heartbeat would leave up to a second unflown)."""
     for seed in (0, 1, 2):
-        s = start_sitl("--once", "--scenario", scenario, "--seed", str(seed), connect=False)
+        s = start_sitl("--once", "--scenario", scenario, "--seed", str(seed), connect=False, speed=REAL_TIME)
         run_dir = tmp_path / f"seed{seed}"
         run_dir.mkdir()
         c = start_companion(s.instance, run_dir, landing_policy())
-        rc, summary = c.wait(wall(150))
-        assert s.proc.wait(timeout=wall(15)) == 0
+        rc, summary = c.wait(wall(150, REAL_TIME))
+        assert s.proc.wait(timeout=wall(15, REAL_TIME)) == 0
         time.sleep(0.2)
         [event] = s.events
         flight = f"scenario {scenario} seed {seed}: {event}, companion {rc} {summary}"
@@ -427,6 +429,12 @@ def test_the_policy_lands_on_the_moving_ugv(start_sitl, start_companion, tmp_pat
         assert event["landing_distance_m"] <= 0.8, flight
         rates_hz = summary["telemetry_rates_hz"]
         assert min(rates_hz.values()) >= 45, f"the flight asked for 50 Hz and got {rates_hz}"
+        with open(c.dir / "frames.csv") as f:
+            rows = list(csv.DictReader(f))
+        first_seen = next(i for i, r in enumerate(rows) if r["detected"] == "1")
+        frame_t_s = [float(r["frame_t_s"]) for r in rows[first_seen:]]
+        gap_s = max(b - a for a, b in zip(frame_t_s, frame_t_s[1:]))
+        assert gap_s <= 0.3, f"{flight}: {gap_s:.2f} s between two flown frames (period 0.1 s)"
 
 
 def test_the_landing_picture_draws_the_saved_frames_with_their_marker_box(start_sitl, start_companion, tmp_path):

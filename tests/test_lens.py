@@ -8,7 +8,7 @@ import json
 import subprocess
 import time
 
-from conftest import ROOT, wall
+from conftest import REAL_TIME, ROOT, wall
 from test_companion import landing_policy, start_companion  # noqa: F401 (fixture)
 from test_evaluate import EVALUATE_BIN
 from test_policy import assert_one_error_line
@@ -52,10 +52,11 @@ def test_a_lens_that_does_not_cover_the_policys_pinhole_is_refused_with_one_line
 def test_the_closed_loop_lands_through_the_fisheye(start_sitl, start_companion, tmp_path):
     """sitl renders through the 150-degree fisheye, the companion rectifies its frames to the
     policy's pinhole: the shipped policy lands on the moving UGV of scenario b."""
-    s = start_sitl("--once", "--scenario", "b", "--seed", "3", "--camera-calibration", str(COVERS), connect=False)
+    s = start_sitl("--once", "--scenario", "b", "--seed", "3", "--camera-calibration", str(COVERS), connect=False,
+                   speed=REAL_TIME)
     c = start_companion(s.instance, tmp_path, landing_policy(), "--camera-calibration", str(COVERS))
-    rc, summary = c.wait(wall(150))
-    assert s.proc.wait(timeout=wall(15)) == 0
+    rc, summary = c.wait(wall(150, REAL_TIME))
+    assert s.proc.wait(timeout=wall(15, REAL_TIME)) == 0
     time.sleep(0.2)
     [event] = s.events
     assert rc == 0 and summary["outcome"] == "landed", (event, summary, c.stderr()[-3000:])
