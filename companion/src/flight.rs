@@ -141,10 +141,13 @@ impl FlyArgs {
                 let text = std::fs::read_to_string(path)
                     .with_context(|| format!("--config: cannot read {}", path.display()))?;
                 toml::from_str(&text).map_err(|e| {
+                    let line = e
+                        .span()
+                        .map_or(1, |span| 1 + text[..span.start].matches('\n').count());
                     anyhow::anyhow!(
-                        "--config {}: {}",
+                        "--config {} line {line}: {}",
                         path.display(),
-                        e.to_string().lines().next().unwrap_or("invalid TOML")
+                        e.message().replace('\n', " ")
                     )
                 })?
             }
@@ -1188,6 +1191,12 @@ mod tests {
         std::fs::write(&path, "takeoff_alt_m = \"high\"\n").unwrap();
         let e = args.flight_config().unwrap_err().to_string();
         assert!(e.starts_with("--config") && !e.contains('\n'), "{e}");
+        std::fs::write(&path, "takeoff_alt_m = 4.0\noffboard_confirm_s = 3.0\n").unwrap();
+        let e = args.flight_config().unwrap_err().to_string();
+        assert!(
+            e.contains("line 2") && e.contains("unknown field `offboard_confirm_s`"),
+            "{e}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
