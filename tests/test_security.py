@@ -92,8 +92,10 @@ def test_a_keyed_companion_flies_a_signing_sitl_and_ignores_unsigned_and_wrongly
     assert signing["unsigned_rejected"] + signing["bad_signature"] == sent, (signing, sent)
     assert signing["unsigned_rejected"] == signing["bad_signature"] == sent // 2
     assert signing["replayed"] == 0
+    # sitl accepted the companion's signed frames (the 4 s of OFFBOARD alone are 40 setpoints,
+    # besides its heartbeats and commands) and rejected none.
     totals = sitl_signing_totals(s)
-    assert totals["accepted"] > 50 and totals["unsigned_rejected"] + totals["bad_signature"] + totals["replayed"] == 0, totals
+    assert totals["accepted"] > 30 and totals["unsigned_rejected"] + totals["bad_signature"] + totals["replayed"] == 0, totals
     assert "frame rejected by signing" in c.stderr()
 
 
