@@ -18,12 +18,14 @@
 //!
 //! Speed: the ray of pixel (u, v) is linear in u and v, so each row walks it incrementally; a
 //! ray is intersected with the UGV's box (and its shadow tested) only inside the projected
-//! bounding rectangle of the box and its shadow, and otherwise with the ground plane. Along a
+//! bounding rectangle of the box and its shadow, eight rays at a time (`lanes`), and otherwise
+//! with the ground plane. Along a
 //! row the ground point is computed exactly every few pixels and stepped linearly in between
 //! (in fixed point, within 0.1 texel of the exact point); the ground texture is sampled at the
 //! mip level of the pixel's footprint (no aliasing shimmer at altitude, cache-friendly), and
 //! bilinearly when magnified (low above the ground), so texels never show as blocks.
 
+mod lanes;
 mod sensor;
 mod texture;
 pub mod views;
@@ -357,6 +359,17 @@ struct FrameSetup {
     shadow_256: u32,
 }
 
+impl FrameSetup {
+    /// Body-frame ray `ray` in NED and in the UGV's frame.
+    #[inline(always)]
+    fn ned_and_ugv(&self, ray: &V3) -> (V3, V3) {
+        let dot = |row: &V3| row[0] * ray[0] + row[1] * ray[1] + row[2] * ray[2];
+        let d = self.body_to_ned.each_ref().map(dot);
+        let (cos, sin) = self.ugv_cos_sin;
+        (d, [cos * d[0] + sin * d[1], -sin * d[0] + cos * d[1], d[2]])
+    }
+}
+
 /// Brightness of a surface with normal `n` (NED) relative to a horizontal one, by Lambert's law
 /// with the fixed sun plus ambient light.
 fn lambert_relative(n: &Vector3<f64>) -> f64 {
@@ -368,34 +381,6 @@ fn lambert_relative(n: &Vector3<f64>) -> f64 {
 fn toward_sun_ned() -> Vector3<f64> {
     let (az, el) = (SUN_AZIMUTH_DEG.to_radians(), SUN_ELEVATION_DEG.to_radians());
     Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), -el.sin())
-}
-
-/// Where the ray from `o` along `e` (UGV frame) enters the UGV's box: the distance (in units of
-/// `e`; <= 0 when `o` is inside) and the axis of the entry face (0 front/rear, 1 sides, 2 top
-/// or bottom); None if it misses.
-#[inline(always)]
-fn box_entry(s: &FrameSetup, o: &V3, e: &V3) -> Option<(f32, usize)> {
-    let slab = |axis: usize, lo: f32, hi: f32| {
-        let inv = 1.0 / e[axis];
-        let (t1, t2) = ((lo - o[axis]) * inv, (hi - o[axis]) * inv);
-        (t1.min(t2), t1.max(t2))
-    };
-    let (x_near, x_far) = slab(0, -s.half_length_m, s.half_length_m);
-    let (y_near, y_far) = slab(1, -s.half_width_m, s.half_width_m);
-    let (z_near, z_far) = slab(2, -s.plate_height_m, 0.0);
-    let near = x_near.max(y_near).max(z_near);
-    let far = x_far.min(y_far).min(z_far);
-    if !(near <= far && far > 0.0) {
-        return None;
-    }
-    let axis = if near == z_near {
-        2
-    } else if near == x_near {
-        0
-    } else {
-        1
-    };
-    Some((near, axis))
 }
 
 impl Camera {
@@ -528,8 +513,16 @@ impl Camera {
         let width = w as usize;
         let pixels: &mut [u8] = out;
         if let Some(lens) = &self.lens {
-            for (p, ray) in pixels.iter_mut().zip(&lens.rays_body) {
-                *p = self.lens_pixel(&setup, ray);
+            let mut rays = lanes::Rays::default();
+            for (chunk, body) in pixels
+                .chunks_mut(lanes::LANES)
+                .zip(lens.rays_body.chunks(lanes::LANES))
+            {
+                for (i, ray) in body.iter().enumerate() {
+                    let (d, e) = setup.ned_and_ugv(ray);
+                    rays.set(i, &d, &e);
+                }
+                self.grays(&setup, &rays, chunk);
             }
         } else {
             for (v, row) in pixels.chunks_exact_mut(width).enumerate() {
@@ -755,38 +748,22 @@ impl Camera {
         self.ground_span(s, &ray_row, 0, &mut row[..u0], &columns);
         let ugv_row = along(&s.ugv_ray0, &s.ugv_dv, vf);
         let (first, end) = (u0.max(columns.start), u1.min(columns.end));
-        for (u, p) in row.iter_mut().enumerate().take(end).skip(first) {
-            let uf = u as f32;
-            let e = along(&ugv_row, &s.ugv_du, uf);
-            *p = self.gray_along(s, &along(&ray_row, &s.ray_du, uf), &e);
+        if first < end {
+            let mut rays = lanes::Rays::default();
+            for (k, chunk) in row[first..end].chunks_mut(lanes::LANES).enumerate() {
+                let u = first + k * lanes::LANES;
+                for i in 0..lanes::LANES {
+                    let uf = (u + i) as f32;
+                    let (d, e) = (
+                        along(&ray_row, &s.ray_du, uf),
+                        along(&ugv_row, &s.ugv_du, uf),
+                    );
+                    rays.set(i, &d, &e);
+                }
+                self.grays(s, &rays, chunk);
+            }
         }
         self.ground_span(s, &ray_row, u1, &mut row[u1..], &columns);
-    }
-
-    /// The gray along NED ray `d`, `e` in the UGV's frame: the UGV, or the ground (in its
-    /// shadow or not), or the sky.
-    #[inline(always)]
-    fn gray_along(&self, s: &FrameSetup, d: &V3, e: &V3) -> u8 {
-        match self.ugv_gray(s, e) {
-            Some(gray) => gray,
-            None => match self.ground_point(s, d) {
-                Some(g) if self.in_ugv_shadow(s, e) => {
-                    ((u32::from(self.ground_texel(s, &g)) * s.shadow_256 + 128) >> 8) as u8
-                }
-                Some(g) => self.ground_texel(s, &g),
-                None => SKY_GRAY,
-            },
-        }
-    }
-
-    /// The gray of the lens's pixel whose body-frame ray is `ray`.
-    #[inline(always)]
-    fn lens_pixel(&self, s: &FrameSetup, ray: &V3) -> u8 {
-        let dot = |row: &V3| row[0] * ray[0] + row[1] * ray[1] + row[2] * ray[2];
-        let d = s.body_to_ned.each_ref().map(dot);
-        let (cos, sin) = s.ugv_cos_sin;
-        let e = [cos * d[0] + sin * d[1], -sin * d[0] + cos * d[1], d[2]];
-        self.gray_along(s, &d, &e)
     }
 
     /// Renders the ground (or sky) into `pixels`, the row's pixels from column `first` on, the
@@ -951,45 +928,6 @@ impl Camera {
         let top = t(0, 0) * (256 - fc) + t(0, 1) * fc;
         let bottom = t(1, 0) * (256 - fc) + t(1, 1) * fc;
         ((top * (256 - fr) + bottom * fr + (1 << 15)) >> 16) as u8
-    }
-
-    /// The UGV along UGV-frame ray `e`, if the ray hits its box.
-    #[inline(always)]
-    fn ugv_gray(&self, s: &FrameSetup, e: &V3) -> Option<u8> {
-        let o = &s.ugv_origin;
-        let (near, axis) = box_entry(s, o, e)?;
-        if near <= 0.0 {
-            // The camera is inside the box.
-            return Some(s.tyre[0]);
-        }
-        if axis == 2 {
-            // The top plate, from above.
-            let forward = o[0] + near * e[0];
-            let right = o[1] + near * e[1];
-            let across = (right - s.marker_right_m) * s.inv_marker_side + 0.5;
-            let down = (s.marker_forward_m - forward) * s.inv_marker_side + 0.5;
-            if (0.0..1.0).contains(&across) && (0.0..1.0).contains(&down) {
-                let gray = self.marker.sample(s.marker_level, across, down);
-                return Some((gray + 0.5) as u8);
-            }
-            return Some(PLATE_GRAY);
-        }
-        let face = 2 * axis + usize::from(e[axis] > 0.0);
-        let height_m = -(o[2] + near * e[2]);
-        Some(if height_m < TYRE_HEIGHT_M as f32 {
-            s.tyre[face]
-        } else {
-            s.body[face]
-        })
-    }
-
-    /// Whether the ground point of UGV-frame ray `e` lies in the UGV's shadow.
-    #[inline(always)]
-    fn in_ugv_shadow(&self, s: &FrameSetup, e: &V3) -> bool {
-        let o = &s.ugv_origin;
-        let t = -o[2] / e[2];
-        let ground = [o[0] + t * e[0], o[1] + t * e[1], 0.0];
-        box_entry(s, &ground, &s.toward_sun_ugv).is_some()
     }
 }
 

@@ -1,0 +1,190 @@
+//! The rays that may meet the UGV, [`LANES`] at a time: first the arithmetic of every lane's
+//! ray (the box's slabs, the plate's coordinates, the ground point and the shadow's test) in
+//! loops over arrays without branches, which the compiler turns into SIMD, then each pixel's
+//! gray from those with its texture loads. Each value comes from the same operations in the
+//! same order as it would for one ray on its own, so the order of the rays changes no pixel.
+
+use super::{
+    Camera, FrameSetup, GroundPoint, FIXED_BITS, FIXED_ONE, PLATE_GRAY, SKY_GRAY, TYRE_HEIGHT_M, V3,
+};
+
+/// Rays per batch.
+pub(super) const LANES: usize = 8;
+
+type Lanes = [f32; LANES];
+
+/// A batch of rays: NED (`d`, through pixel centres, camera axis component 1) and the same in
+/// the UGV's frame (`e`), component by component.
+#[derive(Default)]
+pub(super) struct Rays {
+    d: [Lanes; 3],
+    e: [Lanes; 3],
+}
+
+impl Rays {
+    /// Lane `i`: NED ray `d`, `e` in the UGV's frame.
+    #[inline(always)]
+    pub fn set(&mut self, i: usize, d: &V3, e: &V3) {
+        for axis in 0..3 {
+            self.d[axis][i] = d[axis];
+            self.e[axis][i] = e[axis];
+        }
+    }
+}
+
+/// What each ray of a batch meets, for [`Camera::gray`].
+struct Hits {
+    /// The ray enters the UGV's box, at `near` (units of the ray; <= 0 from inside), through
+    /// a face across `axis` (0 front / rear, 1 sides, 2 top / bottom) on its `positive` side.
+    in_box: [bool; LANES],
+    near: Lanes,
+    axis: [u8; LANES],
+    positive: [bool; LANES],
+    /// Where it meets the top plate, in marker sides from the marker's corner: across, down.
+    across: Lanes,
+    down: Lanes,
+    /// Height of the entry point above the ground, m (on a side).
+    height_m: Lanes,
+    /// It meets the ground (below the horizon): at these 16.16 fixed-point texel coordinates
+    /// before the wrap, at a footprint of 2^`exponent` texels squared, in the UGV's shadow.
+    on_ground: [bool; LANES],
+    north_fixed: Lanes,
+    east_fixed: Lanes,
+    exponent: [i32; LANES],
+    shadowed: [bool; LANES],
+}
+
+/// Where ray `e` from `o` (UGV frame) meets the UGV's box: entry and exit distances and the
+/// entry's axis (see [`Hits`]); they enter iff `near <= far && far > 0`.
+#[inline(always)]
+fn slabs(s: &FrameSetup, o: &V3, e: &V3) -> (f32, f32, u8) {
+    let slab = |axis: usize, lo: f32, hi: f32| {
+        let inv = 1.0 / e[axis];
+        let (t1, t2) = ((lo - o[axis]) * inv, (hi - o[axis]) * inv);
+        (t1.min(t2), t1.max(t2))
+    };
+    let (x_near, x_far) = slab(0, -s.half_length_m, s.half_length_m);
+    let (y_near, y_far) = slab(1, -s.half_width_m, s.half_width_m);
+    let (z_near, z_far) = slab(2, -s.plate_height_m, 0.0);
+    let near = x_near.max(y_near).max(z_near);
+    let far = x_far.min(y_far).min(z_far);
+    let axis = if near == z_near {
+        2
+    } else if near == x_near {
+        0
+    } else {
+        1
+    };
+    (near, far, axis)
+}
+
+/// The arithmetic of [`Hits`] for every lane of `rays`.
+#[inline(always)]
+fn hits(s: &FrameSetup, rays: &Rays) -> Hits {
+    let o = &s.ugv_origin;
+    let mut h = Hits {
+        in_box: [false; LANES],
+        near: [0.0; LANES],
+        axis: [0; LANES],
+        positive: [false; LANES],
+        across: [0.0; LANES],
+        down: [0.0; LANES],
+        height_m: [0.0; LANES],
+        on_ground: [false; LANES],
+        north_fixed: [0.0; LANES],
+        east_fixed: [0.0; LANES],
+        exponent: [0; LANES],
+        shadowed: [false; LANES],
+    };
+    for i in 0..LANES {
+        let e = [rays.e[0][i], rays.e[1][i], rays.e[2][i]];
+        let d = [rays.d[0][i], rays.d[1][i], rays.d[2][i]];
+        // The box.
+        let (near, far, axis) = slabs(s, o, &e);
+        h.in_box[i] = near <= far && far > 0.0;
+        h.near[i] = near;
+        h.axis[i] = axis;
+        let along_axis = if axis == 0 {
+            e[0]
+        } else if axis == 1 {
+            e[1]
+        } else {
+            e[2]
+        };
+        h.positive[i] = along_axis > 0.0;
+        let forward = o[0] + near * e[0];
+        let right = o[1] + near * e[1];
+        h.across[i] = (right - s.marker_right_m) * s.inv_marker_side + 0.5;
+        h.down[i] = (s.marker_forward_m - forward) * s.inv_marker_side + 0.5;
+        h.height_m[i] = -(o[2] + near * e[2]);
+        // The ground.
+        h.on_ground[i] = d[2] > 1e-6 && s.ground_visible;
+        let inv = 1.0 / d[2];
+        h.north_fixed[i] = (s.frac_north + s.height_texels * d[0] * inv) * FIXED_ONE;
+        h.east_fixed[i] = (s.frac_east + s.height_texels * d[1] * inv) * FIXED_ONE;
+        let inv2 = inv * inv;
+        let footprint2 =
+            s.footprint_scale2 * (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) * inv2 * inv2;
+        h.exponent[i] = ((footprint2.to_bits() >> 23) & 0xFF) as i32 - 127;
+        // The shadow: the ground point's ray toward the sun meets the box.
+        let t = -o[2] / e[2];
+        let ground = [o[0] + t * e[0], o[1] + t * e[1], 0.0];
+        let (near, far, _) = slabs(s, &ground, &s.toward_sun_ugv);
+        h.shadowed[i] = near <= far && far > 0.0;
+    }
+    h
+}
+
+impl Camera {
+    /// The grays along `rays` into `out` (at most [`LANES`]): the UGV, or the ground (in its
+    /// shadow or not), or the sky.
+    pub(super) fn grays(&self, s: &FrameSetup, rays: &Rays, out: &mut [u8]) {
+        let h = hits(s, rays);
+        for (i, p) in out.iter_mut().enumerate() {
+            *p = self.gray(s, &h, i, rays.d[2][i]);
+        }
+    }
+
+    /// The gray of lane `i` of `h`, whose NED ray's down component is `down`.
+    #[inline(always)]
+    fn gray(&self, s: &FrameSetup, h: &Hits, i: usize, down: f32) -> u8 {
+        if h.in_box[i] {
+            if h.near[i] <= 0.0 {
+                // The camera is inside the box.
+                return s.tyre[0];
+            }
+            let axis = usize::from(h.axis[i]);
+            if axis == 2 {
+                // The top plate, from above.
+                let (across, down) = (h.across[i], h.down[i]);
+                if (0.0..1.0).contains(&across) && (0.0..1.0).contains(&down) {
+                    let gray = self.marker.sample(s.marker_level, across, down);
+                    return (gray + 0.5) as u8;
+                }
+                return PLATE_GRAY;
+            }
+            let face = 2 * axis + usize::from(h.positive[i]);
+            return if h.height_m[i] < TYRE_HEIGHT_M as f32 {
+                s.tyre[face]
+            } else {
+                s.body[face]
+            };
+        }
+        if !h.on_ground[i] {
+            return SKY_GRAY;
+        }
+        let fixed = |x: f32, whole: u32| (x as i64 as u32).wrapping_add(whole << FIXED_BITS);
+        let g = GroundPoint {
+            north_fx: fixed(h.north_fixed[i], s.int_north),
+            east_fx: fixed(h.east_fixed[i], s.int_east),
+            level: ((h.exponent[i] + 1) >> 1).clamp(0, s.max_level) as u32,
+            down,
+        };
+        let texel = self.ground_texel(s, &g);
+        if h.shadowed[i] {
+            ((u32::from(texel) * s.shadow_256 + 128) >> 8) as u8
+        } else {
+            texel
+        }
+    }
+}
