@@ -5,7 +5,8 @@
 //! same order as it would for one ray on its own, so the order of the rays changes no pixel.
 
 use super::{
-    Camera, FrameSetup, GroundPoint, FIXED_BITS, FIXED_ONE, PLATE_GRAY, SKY_GRAY, TYRE_HEIGHT_M, V3,
+    ground_footprint, Camera, FrameSetup, GroundFootprint, GroundPoint, PLATE_GRAY, SKY_GRAY,
+    TYRE_HEIGHT_M, V3,
 };
 
 /// Rays per batch.
@@ -33,6 +34,7 @@ impl Rays {
 }
 
 /// What each ray of a batch meets, for [`Camera::gray`].
+#[derive(Default)]
 struct Hits {
     /// The ray enters the UGV's box, at `near` (units of the ray; <= 0 from inside), through
     /// a face across `axis` (0 front / rear, 1 sides, 2 top / bottom) on its `positive` side.
@@ -45,19 +47,16 @@ struct Hits {
     down: Lanes,
     /// Height of the entry point above the ground, m (on a side).
     height_m: Lanes,
-    /// It meets the ground (below the horizon): at these 16.16 fixed-point texel coordinates
-    /// before the wrap, at a footprint of 2^`exponent` texels squared, in the UGV's shadow.
+    /// It meets the ground (below the horizon), with this footprint, in the UGV's shadow.
     on_ground: [bool; LANES],
-    north_fixed: Lanes,
-    east_fixed: Lanes,
-    exponent: [i32; LANES],
+    ground: [GroundFootprint; LANES],
     shadowed: [bool; LANES],
 }
 
-/// Where ray `e` from `o` (UGV frame) meets the UGV's box: entry and exit distances and the
-/// entry's axis (see [`Hits`]); they enter iff `near <= far && far > 0`.
+/// Where ray `e` from `o` (UGV frame) enters the UGV's box: the entry distance, whether it
+/// enters at all and the entry's axis (see [`Hits`]).
 #[inline(always)]
-fn slabs(s: &FrameSetup, o: &V3, e: &V3) -> (f32, f32, u8) {
+fn slabs(s: &FrameSetup, o: &V3, e: &V3) -> (f32, bool, u8) {
     let slab = |axis: usize, lo: f32, hi: f32| {
         let inv = 1.0 / e[axis];
         let (t1, t2) = ((lo - o[axis]) * inv, (hi - o[axis]) * inv);
@@ -75,33 +74,20 @@ fn slabs(s: &FrameSetup, o: &V3, e: &V3) -> (f32, f32, u8) {
     } else {
         1
     };
-    (near, far, axis)
+    (near, near <= far && far > 0.0, axis)
 }
 
 /// The arithmetic of [`Hits`] for every lane of `rays`.
 #[inline(always)]
 fn hits(s: &FrameSetup, rays: &Rays) -> Hits {
     let o = &s.ugv_origin;
-    let mut h = Hits {
-        in_box: [false; LANES],
-        near: [0.0; LANES],
-        axis: [0; LANES],
-        positive: [false; LANES],
-        across: [0.0; LANES],
-        down: [0.0; LANES],
-        height_m: [0.0; LANES],
-        on_ground: [false; LANES],
-        north_fixed: [0.0; LANES],
-        east_fixed: [0.0; LANES],
-        exponent: [0; LANES],
-        shadowed: [false; LANES],
-    };
+    let mut h = Hits::default();
     for i in 0..LANES {
         let e = [rays.e[0][i], rays.e[1][i], rays.e[2][i]];
         let d = [rays.d[0][i], rays.d[1][i], rays.d[2][i]];
         // The box.
-        let (near, far, axis) = slabs(s, o, &e);
-        h.in_box[i] = near <= far && far > 0.0;
+        let (near, in_box, axis) = slabs(s, o, &e);
+        h.in_box[i] = in_box;
         h.near[i] = near;
         h.axis[i] = axis;
         let along_axis = if axis == 0 {
@@ -119,18 +105,11 @@ fn hits(s: &FrameSetup, rays: &Rays) -> Hits {
         h.height_m[i] = -(o[2] + near * e[2]);
         // The ground.
         h.on_ground[i] = d[2] > 1e-6 && s.ground_visible;
-        let inv = 1.0 / d[2];
-        h.north_fixed[i] = (s.frac_north + s.height_texels * d[0] * inv) * FIXED_ONE;
-        h.east_fixed[i] = (s.frac_east + s.height_texels * d[1] * inv) * FIXED_ONE;
-        let inv2 = inv * inv;
-        let footprint2 =
-            s.footprint_scale2 * (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) * inv2 * inv2;
-        h.exponent[i] = ((footprint2.to_bits() >> 23) & 0xFF) as i32 - 127;
+        h.ground[i] = ground_footprint(s, &d);
         // The shadow: the ground point's ray toward the sun meets the box.
         let t = -o[2] / e[2];
         let ground = [o[0] + t * e[0], o[1] + t * e[1], 0.0];
-        let (near, far, _) = slabs(s, &ground, &s.toward_sun_ugv);
-        h.shadowed[i] = near <= far && far > 0.0;
+        h.shadowed[i] = slabs(s, &ground, &s.toward_sun_ugv).1;
     }
     h
 }
@@ -173,14 +152,7 @@ impl Camera {
         if !h.on_ground[i] {
             return SKY_GRAY;
         }
-        let fixed = |x: f32, whole: u32| (x as i64 as u32).wrapping_add(whole << FIXED_BITS);
-        let g = GroundPoint {
-            north_fx: fixed(h.north_fixed[i], s.int_north),
-            east_fx: fixed(h.east_fixed[i], s.int_east),
-            level: ((h.exponent[i] + 1) >> 1).clamp(0, s.max_level) as u32,
-            down,
-        };
-        let texel = self.ground_texel(s, &g);
+        let texel = self.ground_texel(s, &GroundPoint::new(s, &h.ground[i], down));
         if h.shadowed[i] {
             ((u32::from(texel) * s.shadow_256 + 128) >> 8) as u8
         } else {

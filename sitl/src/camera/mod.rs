@@ -19,9 +19,9 @@
 //! Speed: the ray of pixel (u, v) is linear in u and v, so each row walks it incrementally; a
 //! ray is intersected with the UGV's box (and its shadow tested) only inside the projected
 //! bounding rectangle of the box and its shadow, eight rays at a time (`lanes`), and otherwise
-//! with the ground plane. Along a
-//! row the ground point is computed exactly every few pixels and stepped linearly in between
-//! (in fixed point, within 0.1 texel of the exact point); the ground texture is sampled at the
+//! with the ground plane. Along a row the ground point is computed exactly every few pixels and
+//! stepped linearly in between (in fixed point, within 0.1 texel of the exact point); the
+//! ground texture is sampled at the
 //! mip level of the pixel's footprint (no aliasing shimmer at altitude, cache-friendly), and
 //! bilinearly when magnified (low above the ground), so texels never show as blocks.
 
@@ -84,6 +84,47 @@ struct GroundPoint {
     level: u32,
     /// The down component of the ray (its length along the camera axis is 1).
     down: f32,
+}
+
+/// The arithmetic of a ray's ground point, without a branch: [`GroundPoint::new`] finishes it.
+#[derive(Debug, Clone, Copy, Default)]
+struct GroundFootprint {
+    /// Level-0 texel coordinates from the camera's whole texel, times [`FIXED_ONE`].
+    north_fixed: f32,
+    east_fixed: f32,
+    /// Binary exponent of the pixel's footprint on the ground, squared, texels.
+    exponent: i32,
+}
+
+/// The [`GroundFootprint`] of NED ray `d` (meaningful only below the horizon, `d[2] > 0`).
+#[inline(always)]
+fn ground_footprint(s: &FrameSetup, d: &V3) -> GroundFootprint {
+    let inv = 1.0 / d[2];
+    let north = s.frac_north + s.height_texels * d[0] * inv;
+    let east = s.frac_east + s.height_texels * d[1] * inv;
+    // The footprint of the pixel on the ground along its long axis, in texels, is
+    // height |d| / (f dz^2); its square's binary exponent halved (rounded) is the level.
+    let inv2 = inv * inv;
+    let footprint2 = s.footprint_scale2 * (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) * inv2 * inv2;
+    GroundFootprint {
+        north_fixed: north * FIXED_ONE,
+        east_fixed: east * FIXED_ONE,
+        exponent: ((footprint2.to_bits() >> 23) & 0xFF) as i32 - 127,
+    }
+}
+
+impl GroundPoint {
+    /// The ground point of footprint `f` of a ray whose down component is `down`.
+    #[inline(always)]
+    fn new(s: &FrameSetup, f: &GroundFootprint, down: f32) -> Self {
+        let fixed = |x: f32, whole: u32| (x as i64 as u32).wrapping_add(whole << FIXED_BITS);
+        Self {
+            north_fx: fixed(f.north_fixed, s.int_north),
+            east_fx: fixed(f.east_fixed, s.int_east),
+            level: ((f.exponent + 1) >> 1).clamp(0, s.max_level) as u32,
+            down,
+        }
+    }
 }
 
 /// The camera and its sensor. Every field is documented with its default.
@@ -877,23 +918,7 @@ impl Camera {
         if !(d[2] > 1e-6 && s.ground_visible) {
             return None;
         }
-        let inv = 1.0 / d[2];
-        let north = s.frac_north + s.height_texels * d[0] * inv;
-        let east = s.frac_east + s.height_texels * d[1] * inv;
-        // The footprint of the pixel on the ground along its long axis, in texels, is
-        // height |d| / (f dz^2); its square's binary exponent halved (rounded) is the level.
-        let inv2 = inv * inv;
-        let footprint2 =
-            s.footprint_scale2 * (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) * inv2 * inv2;
-        let exponent = ((footprint2.to_bits() >> 23) & 0xFF) as i32 - 127;
-        let fixed =
-            |x: f32, whole: u32| ((x * FIXED_ONE) as i64 as u32).wrapping_add(whole << FIXED_BITS);
-        Some(GroundPoint {
-            north_fx: fixed(north, s.int_north),
-            east_fx: fixed(east, s.int_east),
-            level: ((exponent + 1) >> 1).clamp(0, s.max_level) as u32,
-            down: d[2],
-        })
+        Some(GroundPoint::new(s, &ground_footprint(s, d), d[2]))
     }
 
     /// The ground's gray at a ground point: the nearest texel of its level, or bilinear between
