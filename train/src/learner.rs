@@ -2,6 +2,8 @@
 //! update schedule shared by both (the paper's "10 iterations of 5 updates each time the UAV
 //! lands", mini-batches from the replay buffer), and `Learner`, an enum over TD3 and SAC.
 
+use std::path::Path;
+
 use crate::nets::{dense, ExportLayerError};
 use crate::normalize::ObsNormalizer;
 use crate::replay::{Batch, ReplayBuffer};
@@ -356,6 +358,36 @@ impl Learner {
             n.fold_into(first);
         }
         Ok(mlp)
+    }
+
+    /// Sets every network to the parameters of checkpoint `path` (as [`Learner::varmap`]
+    /// saves it); why not, in one line: a file that cannot be read, a parameter it lacks or
+    /// holds in another shape.
+    pub fn load(&self, path: &Path) -> Result<(), String> {
+        // The first line of candle's message: what follows is its backtrace, if it took one.
+        let first_line =
+            |e: candle_core::Error| e.to_string().lines().next().unwrap_or_default().to_string();
+        let saved = candle_core::safetensors::load(path, &Device::Cpu).map_err(first_line)?;
+        let vars = self
+            .varmap()
+            .data()
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        for (name, var) in vars.iter() {
+            let value = saved
+                .get(name)
+                .ok_or_else(|| format!("it holds no `{name}`"))?;
+            if value.dims() != var.dims() {
+                return Err(format!(
+                    "`{name}` is {:?} there and {:?} here (other networks)",
+                    value.dims(),
+                    var.dims()
+                ));
+            }
+            var.set(value)
+                .map_err(|e| format!("`{name}`: {}", first_line(e)))?;
+        }
+        Ok(())
     }
 
     /// Every parameter, for a checkpoint.

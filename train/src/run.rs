@@ -16,6 +16,8 @@
 //! warm start; the critics learn the demonstrations' values meanwhile), and with `bc_alpha`
 //! > 0 every later actor update is TD3+BC's (Fujimoto & Gu 2021) on a demonstration batch.
 
+use std::path::PathBuf;
+
 use crate::baseline::PidParams;
 use crate::env::{EnvError, EnvParams, LandingEnv, RewardParams, Step, PRIVILEGED_LEN};
 use crate::evaluate::EvaluateError;
@@ -134,6 +136,12 @@ pub struct TrainConfig {
     /// The environment.
     #[serde(default)]
     pub env: EnvParams,
+    /// A checkpoint of an earlier run (its `checkpoint-trial<i>.safetensors`) that every
+    /// trial's networks (actor, critics and their targets) start from instead of random
+    /// weights: fine-tuning on other tasks. It must come from the same algorithm, networks,
+    /// observation layout and critic; the optimisers and the replay buffer start empty.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<PathBuf>,
 }
 
 /// Why a run could not be set up or went wrong.
@@ -154,6 +162,9 @@ pub enum RunError {
     /// A validation flight of the policy selection failed.
     #[error("policy selection: {0}")]
     Selection(#[from] EvaluateError),
+    /// The checkpoint to start from could not be loaded.
+    #[error("cannot start from checkpoint {path}: {reason}")]
+    Init { path: PathBuf, reason: String },
     /// A value that cannot work.
     #[error("{0}")]
     Invalid(String),
@@ -176,6 +187,7 @@ impl TrainConfig {
             demos: Demos::default(),
             selection: Selection::default(),
             env: EnvParams::default(),
+            init: None,
         };
         match name {
             "paper" => Ok(paper),
@@ -296,6 +308,9 @@ impl TrainConfig {
         }
         if self.schedule.batch_size == 0 || self.schedule.replay_capacity == 0 {
             return bad("batch_size and replay_capacity must be > 0");
+        }
+        if self.init.is_some() && self.schedule.normalize_observations {
+            return bad("init: a checkpoint holds no observation normalisation to start from");
         }
         if self.schedule.envs == 0 || self.schedule.env_threads == 0 {
             return bad("envs and env_threads must be > 0");
@@ -548,6 +563,12 @@ impl Trial {
             Algo::Td3 => Learner::td3(config.td3.clone(), n_obs, n_critic_obs, 3, seed)?,
             Algo::Sac => Learner::sac(config.sac.clone(), n_obs, n_critic_obs, 3, seed)?,
         };
+        if let Some(path) = &config.init {
+            learner.load(path).map_err(|reason| RunError::Init {
+                path: path.clone(),
+                reason,
+            })?;
+        }
         if schedule.normalize_observations {
             learner = learner.normalizing(n_critic_obs);
         }

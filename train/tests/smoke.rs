@@ -310,3 +310,53 @@ fn a_policy_selection_validates_snapshots_beside_training_and_exports_the_chosen
         "{err}"
     );
 }
+
+#[test]
+fn a_run_started_from_a_checkpoint_starts_with_its_networks() {
+    let mut config = tiny_of("scratch", Algo::Td3, Curriculum::LandAcl);
+    config.schedule.batch_size = 16;
+    config.schedule.random_steps = 10;
+    let mut trained = Trial::new(&config, 0).unwrap();
+    while !trained.finished() {
+        trained.next_episode().unwrap();
+    }
+    let dir = std::env::temp_dir().join(format!("train-init-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let checkpoint = dir.join("checkpoint-trial0.safetensors");
+    trained.learner().varmap().save(&checkpoint).unwrap();
+    let actor = trained.learner().policy_mlp().unwrap();
+
+    // Another seed, started from the checkpoint: the trained actor, not its own draws.
+    let mut other = config.clone();
+    other.seed = 7;
+    let fresh = Trial::new(&other, 0)
+        .unwrap()
+        .learner()
+        .policy_mlp()
+        .unwrap();
+    assert_ne!(fresh, actor);
+    other.init = Some(checkpoint.clone());
+    let started = Trial::new(&other, 0).unwrap();
+    assert_eq!(started.learner().policy_mlp().unwrap(), actor);
+
+    // Networks of another shape, a missing file and a normalised run are refused in one line.
+    let mut wider = other.clone();
+    wider.td3.hidden = vec![32, 32];
+    let err = Trial::new(&wider, 0).err().unwrap().to_string();
+    assert!(
+        err.starts_with("cannot start from checkpoint") && err.contains("checkpoint-trial0"),
+        "{err}"
+    );
+    let mut missing = other.clone();
+    missing.init = Some(dir.join("nowhere.safetensors"));
+    let err = Trial::new(&missing, 0).err().unwrap().to_string();
+    assert!(
+        err.contains("nowhere.safetensors") && !err.contains('\n'),
+        "{err}"
+    );
+    let mut normalised = other;
+    normalised.schedule.normalize_observations = true;
+    let err = Trial::new(&normalised, 0).err().unwrap().to_string();
+    assert!(err.contains("normalisation"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

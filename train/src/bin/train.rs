@@ -51,6 +51,11 @@ struct RunArgs {
     /// preset, which are flags).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Start from the networks of an earlier run's checkpoint (DIR/checkpoint-trial0.safetensors)
+    /// instead of random weights: fine-tuning, e.g. on a wider Frontier (same algorithm,
+    /// networks, observation layout and critic).
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Also print every episode as a JSON line on stdout (the row of metrics.csv as an object),
     /// and at the end one line {"done": ...} with the policy's path: for schedulers such as
     /// `scripts/sweep`.
@@ -134,6 +139,12 @@ fn effective_config(run: &RunArgs, matches: &ArgMatches) -> Result<TrainConfig> 
         "episodes": run.episodes, "seed": run.seed, "trials": run.trials,
     }))?;
     override_from_cli(&mut table, top, matches);
+    if let Some(init) = &run.init {
+        table.insert(
+            "init".into(),
+            toml::Value::String(init.display().to_string()),
+        );
+    }
     let schedule = Schedule::from_arg_matches(matches)?;
     override_from_cli(
         section(&mut table, "schedule"),
