@@ -256,6 +256,9 @@ def test_dry_run_runs_the_pipeline_and_sends_no_setpoint_or_command(start_sitl, 
     sent = header.index("sent")
     assert all(r.split(",")[sent] == "0" for r in rows[1:])
     assert all(r.split(",")[header.index("velocity_n_m_s")] != "" for r in rows[1:])
+    step, latency = header.index("step_us"), header.index("latency_us")
+    assert all(0 < int(r.split(",")[step]) <= int(r.split(",")[latency]) for r in rows[1:]), \
+        "the control step is part of each frame's latency"
 
 
 @pytest.mark.parametrize("kind", ["not_onnx", "wrong_shape"])

@@ -278,7 +278,7 @@ impl FrameLog {
             .collect();
         writeln!(
             out,
-            "t_s,frame_seq,frame_t_s,phase,detected,center_x_px,center_y_px,{},action_0,action_1,action_2,velocity_n_m_s,velocity_e_m_s,velocity_d_m_s,sent,latency_us,acquisition_us,{}",
+            "t_s,frame_seq,frame_t_s,phase,detected,center_x_px,center_y_px,{},action_0,action_1,action_2,velocity_n_m_s,velocity_e_m_s,velocity_d_m_s,sent,latency_us,step_us,acquisition_us,{}",
             obs.join(","),
             corners.join(",")
         )?;
@@ -312,6 +312,7 @@ struct Row<'a> {
     velocity: Option<[f32; 3]>,
     sent: bool,
     latency_us: u64,
+    step_us: u64,
     /// The acquisition after the setpoint, when the frame found nothing, µs.
     acquisition_us: Option<u64>,
 }
@@ -326,7 +327,7 @@ fn write_row(log: &mut Option<FrameLog>, r: &Row) -> anyhow::Result<()> {
     };
     writeln!(
         log.out,
-        "{:.3},{},{:.3},{:?},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+        "{:.3},{},{:.3},{:?},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
         r.t_s,
         r.frame.sequence,
         r.frame.timestamp_us as f64 / 1e6,
@@ -345,6 +346,7 @@ fn write_row(log: &mut Option<FrameLog>, r: &Row) -> anyhow::Result<()> {
         opt(r.velocity.map(|v| v[2])),
         u8::from(r.sent),
         r.latency_us,
+        r.step_us,
         r.acquisition_us.map_or(String::new(), |us| us.to_string()),
         corners
     )?;
@@ -448,6 +450,9 @@ struct Period {
     action: PolicyOutput,
     frame: CameraFrame,
     t_s: f64,
+    /// The control step's own time (LVS, observation, policy), µs: the latency less the wait
+    /// for the control loop and the send.
+    step_us: u64,
 }
 
 impl Flight {
@@ -491,7 +496,9 @@ impl Flight {
             return Ok(None);
         }
         let telemetry = self.link.telemetry();
+        let start = Instant::now();
         let step = self.control.step(&frame.image, &telemetry.vehicle());
+        let step_us = start.elapsed().as_micros() as u64;
         self.processed += 1;
         let detected = step.lvs.detection.is_some();
         self.detections += u64::from(detected);
@@ -514,6 +521,7 @@ impl Flight {
             action,
             frame,
             t_s,
+            step_us,
         }))
     }
 
@@ -558,6 +566,7 @@ impl Flight {
             velocity,
             sent,
             latency_us,
+            step_us: p.step_us,
             acquisition_us,
         };
         write_row(&mut self.log, &row)?;
