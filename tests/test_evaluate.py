@@ -67,3 +67,26 @@ def test_the_pid_baseline_flies_with_a_larger_action_scale():
     assert quick["distance_error_m"]["total"] < 0.6 * slow["distance_error_m"]["total"], (quick, slow)
     run = evaluate("--action-scale", "5,5,1", check=False)
     assert run.returncode == 1 and "in its contract" in run.stderr, run.stderr
+
+
+def test_the_pid_baseline_flies_the_gains_of_a_params_file(tmp_path):
+    def pid(*extra, check=True):
+        return subprocess.run([EVALUATE_BIN, "--controller", "pid", "--scenario", "b", "--trials", "1",
+                               "--seed", "1000", "--json", *extra],
+                              capture_output=True, text=True, timeout=900, check=check)
+    brisk = tmp_path / "brisk.toml"
+    brisk.write_text("kp = 3.0\ncentred_radius_m = 0.4\ndescent_m_s = 1.0\n")
+    default, tuned = json.loads(pid().stdout), json.loads(pid("--pid-params", str(brisk)).stdout)
+    assert default["successes"] == tuned["successes"] == 1, (default, tuned)
+    # A 1 m/s descent instead of 0.6 m/s: down sooner.
+    assert tuned["mean_time_to_land_s"] < 0.8 * default["mean_time_to_land_s"], (tuned, default)
+    (tmp_path / "typo.toml").write_text("kp = 3.0\nkpp = 1.0\n")
+    for args, message in [
+        (["--pid-params", str(tmp_path / "typo.toml")], "unknown field `kpp`"),
+        (["--pid-params", str(tmp_path / "missing.toml")], "cannot read"),
+    ]:
+        run = pid(*args, check=False)
+        lines = run.stderr.strip().splitlines()
+        assert run.returncode == 1 and len(lines) == 1 and message in lines[0], run.stderr
+    run = evaluate("--pid-params", str(brisk), check=False)
+    assert run.returncode == 1 and "--controller pid" in run.stderr, run.stderr

@@ -45,6 +45,11 @@ struct Cli {
     /// a policy's is in its contract). A UGV faster than 2 m/s needs more.
     #[arg(long, value_delimiter = ',', num_args = 1)]
     action_scale: Option<Vec<f32>>,
+    /// The PID baseline's gains and limits from a TOML file (`kp`, `lead_s`, `descent_m_s`,
+    /// `centred_radius_m`, `centred_per_m`, `commit_height_m`, `search_speed_m_s`,
+    /// `search_height_m`, `lost_after_frames`; those left out keep their defaults).
+    #[arg(long, value_name = "FILE")]
+    pid_params: Option<PathBuf>,
     /// The scenario: the test scenarios of paper 4.2, `a` (straight, 0.6 m/s) and `b` (curve,
     /// speed changes, wind), the curriculum's `basic`, `default`, `frontier`, or a scenario
     /// TOML file as sitl takes.
@@ -140,7 +145,7 @@ fn write_outputs(dir: &Path, trials: &[Trial], success_radius_m: f64) -> anyhow:
 
 /// Who flies the trials: the PID baseline or a policy file (checked and its contract read).
 enum Flyer {
-    Pid { env: EnvParams },
+    Pid { env: EnvParams, pid: PidParams },
     Policy { path: PathBuf, env: EnvParams },
 }
 
@@ -148,7 +153,7 @@ impl Flyer {
     fn of(cli: &Cli) -> anyhow::Result<Self> {
         let mut flyer = Self::without_lens(cli)?;
         if let Some(path) = &cli.camera_calibration {
-            let (Flyer::Pid { env } | Flyer::Policy { env, .. }) = &mut flyer;
+            let (Flyer::Pid { env, .. } | Flyer::Policy { env, .. }) = &mut flyer;
             env.camera_calibration =
                 Some(LensFile::load(path).map_err(|e| anyhow::anyhow!("{e}"))?);
             // The lens's rectification checked once, before any trial.
@@ -169,10 +174,24 @@ impl Flyer {
                         _ => bail!("--action-scale takes three speeds > 0, N,E,D in m/s"),
                     };
                 }
-                Ok(Flyer::Pid { env })
+                let pid = match &cli.pid_params {
+                    Some(path) => {
+                        let text = std::fs::read_to_string(path).with_context(|| {
+                            format!("--pid-params: cannot read {}", path.display())
+                        })?;
+                        toml::from_str(&text).map_err(|e: toml::de::Error| {
+                            anyhow::anyhow!("--pid-params {}: {}", path.display(), e.message())
+                        })?
+                    }
+                    None => PidParams::default(),
+                };
+                Ok(Flyer::Pid { env, pid })
             }
             (Some(_), None) if cli.action_scale.is_some() => {
                 bail!("--action-scale is the PID baseline's: a policy's is in its contract")
+            }
+            (Some(_), None) if cli.pid_params.is_some() => {
+                bail!("--pid-params is the PID baseline's (--controller pid)")
             }
             (Some(path), None) => {
                 // Loaded once here to check it and read its contract; each thread loads its
@@ -204,8 +223,7 @@ impl Flyer {
         tick: &(dyn Fn() + Sync),
     ) -> anyhow::Result<Vec<Trial>> {
         match self {
-            Flyer::Pid { env } => {
-                let pid = PidParams::default();
+            Flyer::Pid { env, pid } => {
                 let make = || Ok(PidPilot::new(pid.clone(), env));
                 trials(cli, env, scenario, &make, tick)
             }
