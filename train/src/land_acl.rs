@@ -597,6 +597,25 @@ mod tests {
     }
 
     #[test]
+    fn every_frontier_file_of_the_repository_loads() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../curriculum");
+        let mut names = Vec::new();
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let config = LandAclConfig {
+                frontier: Some(ScenarioFile::load(&path).unwrap()),
+                ..LandAclConfig::default()
+            };
+            let tasks = TaskSet::of(&config);
+            let task = tasks.critical(TaskType::Frontier);
+            assert!(tasks.episode(TaskType::Frontier, &task, 1).time_limit_s > 0.0);
+            names.push(path.file_name().unwrap().to_string_lossy().into_owned());
+        }
+        names.sort();
+        assert_eq!(names, ["frontier-suite.toml", "frontier-wide.toml"]);
+    }
+
+    #[test]
     fn a_frontier_file_widens_the_frontier_alone() {
         let wide = Path::new(env!("CARGO_MANIFEST_DIR")).join("../curriculum/frontier-wide.toml");
         let config = LandAclConfig {
