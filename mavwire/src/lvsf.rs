@@ -216,7 +216,7 @@ impl Fragments<'_> {
         out.clear();
         out.reserve(HEADER_BYTES + payload.len());
         header.write_without_crc(out);
-        let crc = crc32_update(crc32_update(CRC_INIT, out), payload) ^ CRC_INIT;
+        let crc = crc32(out, payload);
         out.extend_from_slice(&crc.to_le_bytes());
         out.extend_from_slice(payload);
         true
@@ -371,7 +371,7 @@ fn parse(bytes: &[u8], max_width_px: u16, max_height_px: u16) -> Result<Datagram
     if !sizes_ok {
         return Err(Malformed::Sizes);
     }
-    let crc = crc32_update(crc32_update(CRC_INIT, &bytes[..36]), payload) ^ CRC_INIT;
+    let crc = crc32(&bytes[..36], payload);
     if crc != le_u32(bytes, 36) {
         return Err(Malformed::Crc);
     }
@@ -645,60 +645,12 @@ impl Reassembler {
     }
 }
 
-/// CRC-32 (IEEE 802.3, reflected polynomial 0xEDB88320, as zlib's `crc32`): the register's start
-/// value and the final XOR.
-const CRC_INIT: u32 = 0xFFFF_FFFF;
-
-/// Slicing-by-8 tables for the reflected polynomial, built at compile time.
-const CRC_TABLES: [[u32; 256]; 8] = {
-    let mut tables = [[0u32; 256]; 8];
-    let mut i = 0;
-    while i < 256 {
-        let mut c = i as u32;
-        let mut k = 0;
-        while k < 8 {
-            c = if c & 1 != 0 {
-                0xEDB8_8320 ^ (c >> 1)
-            } else {
-                c >> 1
-            };
-            k += 1;
-        }
-        tables[0][i] = c;
-        i += 1;
-    }
-    let mut t = 1;
-    while t < 8 {
-        let mut i = 0;
-        while i < 256 {
-            let prev = tables[t - 1][i];
-            tables[t][i] = (prev >> 8) ^ tables[0][(prev & 0xFF) as usize];
-            i += 1;
-        }
-        t += 1;
-    }
-    tables
-};
-
-/// Feeds `bytes` into the CRC register `crc` (start with [`CRC_INIT`], XOR the end with it).
-fn crc32_update(mut crc: u32, bytes: &[u8]) -> u32 {
-    let t = &CRC_TABLES;
-    let mut chunks = bytes.chunks_exact(8);
-    for c in &mut chunks {
-        let lo = crc ^ u32::from_le_bytes([c[0], c[1], c[2], c[3]]);
-        crc = t[7][(lo & 0xFF) as usize]
-            ^ t[6][((lo >> 8) & 0xFF) as usize]
-            ^ t[5][((lo >> 16) & 0xFF) as usize]
-            ^ t[4][(lo >> 24) as usize]
-            ^ t[3][c[4] as usize]
-            ^ t[2][c[5] as usize]
-            ^ t[1][c[6] as usize]
-            ^ t[0][c[7] as usize];
-    }
-    for &b in chunks.remainder() {
-        crc = (crc >> 8) ^ t[0][((crc ^ u32::from(b)) & 0xFF) as usize];
-    }
-    crc
+/// CRC-32 (IEEE 802.3, as zlib's `crc32`) of `header` followed by `payload`.
+fn crc32(header: &[u8], payload: &[u8]) -> u32 {
+    let mut hasher = crc32fast::Hasher::new();
+    hasher.update(header);
+    hasher.update(payload);
+    hasher.finalize()
 }
 
 #[cfg(test)]
@@ -736,18 +688,22 @@ mod tests {
 
     #[test]
     fn crc_is_zlibs_crc32() {
-        let crc = |b: &[u8]| crc32_update(CRC_INIT, b) ^ CRC_INIT;
-        assert_eq!(crc(b"123456789"), 0xCBF4_3926);
-        assert_eq!(crc(b""), 0);
+        assert_eq!(crc32(b"1234", b"56789"), 0xCBF4_3926);
+        assert_eq!(crc32(b"", b""), 0);
+        // Bytewise reference: the reflected polynomial 0xEDB88320.
         let long: Vec<u8> = (0..1000u32).map(|i| (i * 7) as u8).collect();
-        let split = crc32_update(crc32_update(CRC_INIT, &long[..333]), &long[333..]) ^ CRC_INIT;
-        assert_eq!(crc(&long), split);
-        // Bytewise reference.
-        let mut slow = CRC_INIT;
+        let mut slow = 0xFFFF_FFFFu32;
         for &b in &long {
-            slow = (slow >> 8) ^ CRC_TABLES[0][((slow ^ u32::from(b)) & 0xFF) as usize];
+            slow ^= u32::from(b);
+            for _ in 0..8 {
+                slow = if slow & 1 != 0 {
+                    0xEDB8_8320 ^ (slow >> 1)
+                } else {
+                    slow >> 1
+                };
+            }
         }
-        assert_eq!(crc(&long), slow ^ CRC_INIT);
+        assert_eq!(crc32(&long[..333], &long[333..]), !slow);
     }
 
     #[test]
@@ -782,7 +738,7 @@ mod tests {
             HEADER_BYTES + 2,
             "the last fragment holds the rest"
         );
-        let crc = crc32_update(crc32_update(CRC_INIT, &second[..36]), &second[40..]) ^ CRC_INIT;
+        let crc = crc32(&second[..36], &second[40..]);
         assert_eq!(&second[36..40], &crc.to_le_bytes());
     }
 
