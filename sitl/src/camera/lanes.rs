@@ -53,12 +53,19 @@ struct Hits {
     shadowed: [bool; LANES],
 }
 
-/// Where ray `e` from `o` (UGV frame) enters the UGV's box: the entry distance, whether it
-/// enters at all and the entry's axis (see [`Hits`]).
+/// The reciprocals of a ray's components, for [`slabs`].
 #[inline(always)]
-fn slabs(s: &FrameSetup, o: &V3, e: &V3) -> (f32, bool, u8) {
+fn reciprocal(e: &V3) -> V3 {
+    e.map(|c| 1.0 / c)
+}
+
+/// Where the ray from `o` (UGV frame) whose components' reciprocals are `inv_e` enters the
+/// UGV's box: the entry distance, whether it enters at all and the entry's axis (see
+/// [`Hits`]).
+#[inline(always)]
+fn slabs(s: &FrameSetup, o: &V3, inv_e: &V3) -> (f32, bool, u8) {
     let slab = |axis: usize, lo: f32, hi: f32| {
-        let inv = 1.0 / e[axis];
+        let inv = inv_e[axis];
         let (t1, t2) = ((lo - o[axis]) * inv, (hi - o[axis]) * inv);
         (t1.min(t2), t1.max(t2))
     };
@@ -86,7 +93,7 @@ fn hits(s: &FrameSetup, rays: &Rays) -> Hits {
         let e = [rays.e[0][i], rays.e[1][i], rays.e[2][i]];
         let d = [rays.d[0][i], rays.d[1][i], rays.d[2][i]];
         // The box.
-        let (near, in_box, axis) = slabs(s, o, &e);
+        let (near, in_box, axis) = slabs(s, o, &reciprocal(&e));
         h.in_box[i] = in_box;
         h.near[i] = near;
         h.axis[i] = axis;
@@ -109,7 +116,7 @@ fn hits(s: &FrameSetup, rays: &Rays) -> Hits {
         // The shadow: the ground point's ray toward the sun meets the box.
         let t = -o[2] / e[2];
         let ground = [o[0] + t * e[0], o[1] + t * e[1], 0.0];
-        h.shadowed[i] = slabs(s, &ground, &s.toward_sun_ugv).1;
+        h.shadowed[i] = slabs(s, &ground, &s.inv_toward_sun_ugv).1;
     }
     h
 }
@@ -118,6 +125,24 @@ impl Camera {
     /// The grays along `rays` into `out` (at most [`LANES`]): the UGV, or the ground (in its
     /// shadow or not), or the sky.
     pub(super) fn grays(&self, s: &FrameSetup, rays: &Rays, out: &mut [u8]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            return unsafe { self.grays_avx2(s, rays, out) };
+        }
+        self.grays_portable(s, rays, out);
+    }
+
+    /// [`Camera::grays`] compiled for AVX2: a batch's arithmetic in one register per value
+    /// instead of two. The same operations (no fused multiply-adds), so the same grays.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn grays_avx2(&self, s: &FrameSetup, rays: &Rays, out: &mut [u8]) {
+        self.grays_portable(s, rays, out);
+    }
+
+    #[inline(always)]
+    fn grays_portable(&self, s: &FrameSetup, rays: &Rays, out: &mut [u8]) {
         let h = hits(s, rays);
         for (i, p) in out.iter_mut().enumerate() {
             *p = self.gray(s, &h, i, rays.d[2][i]);
@@ -157,6 +182,73 @@ impl Camera {
             ((u32::from(texel) * s.shadow_256 + 128) >> 8) as u8
         } else {
             texel
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::{UnitQuaternion, Vector3};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    use super::super::{along, CameraParams, Light, Scene};
+    use super::*;
+    use crate::world::{UgvParams, UgvState};
+
+    /// On a CPU with AVX2 (this one), `grays` runs the AVX2 build: it must give what the
+    /// portable build gives for every pixel, from above the plate to where the UGV is small.
+    #[test]
+    fn the_avx2_batch_gives_the_portable_grays() {
+        let camera = Camera::new(CameraParams::default(), lvs::marker::generate(256), 0.6, 1)
+            .expect("valid camera");
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let ugv_params = UgvParams::default();
+        for height_m in [0.3, 0.8, 2.0, 3.5, 8.0] {
+            let ugv = UgvState::parked(0.0, 0.0, rng.random_range(-3.0..3.0));
+            let offset = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                -height_m,
+            );
+            let scene = Scene {
+                camera_position_ned_m: ugv.marker_ned_m(&ugv_params) + offset,
+                attitude: UnitQuaternion::from_euler_angles(
+                    rng.random_range(-0.4..0.4),
+                    rng.random_range(-0.4..0.4),
+                    rng.random_range(-3.0..3.0),
+                ),
+                body_rates_frd_rad_s: Vector3::zeros(),
+                ugv,
+                ugv_params,
+                light: Light::default(),
+            };
+            let s = camera.setup(&scene);
+            let (w, h) = (640, 480);
+            let (mut fast, mut portable) = ([0u8; LANES], [0u8; LANES]);
+            let mut plate = 0;
+            for v in 0..h {
+                let (ray_row, ugv_row) = (
+                    along(&s.ray0, &s.ray_dv, v as f32),
+                    along(&s.ugv_ray0, &s.ugv_dv, v as f32),
+                );
+                for u in (0..w).step_by(LANES) {
+                    let mut rays = Rays::default();
+                    for i in 0..LANES {
+                        let uf = (u + i) as f32;
+                        rays.set(
+                            i,
+                            &along(&ray_row, &s.ray_du, uf),
+                            &along(&ugv_row, &s.ugv_du, uf),
+                        );
+                    }
+                    camera.grays(&s, &rays, &mut fast);
+                    camera.grays_portable(&s, &rays, &mut portable);
+                    assert_eq!(fast, portable, "height {height_m} m, row {v}, column {u}");
+                    plate += hits(&s, &rays).in_box.iter().filter(|&&b| b).count();
+                }
+            }
+            assert!(plate > 0, "height {height_m} m: the UGV is in view");
         }
     }
 }

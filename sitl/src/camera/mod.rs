@@ -390,8 +390,9 @@ struct FrameSetup {
     /// Shades of the UGV's sides facing +x (front), -x, +y (right), -y: body and tyres.
     body: [u8; 4],
     tyre: [u8; 4],
-    /// Unit vector toward the sun in the UGV's frame.
-    toward_sun_ugv: V3,
+    /// The reciprocals of the components of the unit vector toward the sun in the UGV's
+    /// frame (the shadow's ray, the same for every pixel).
+    inv_toward_sun_ugv: V3,
     /// The attitude's rotation, body to NED, by rows (for a lens's rays).
     body_to_ned: [V3; 3],
     /// NED to the UGV's frame: the cosine and sine of its heading.
@@ -768,7 +769,7 @@ impl Camera {
             marker_level,
             body: normals.map(|n| shade(n, BODY_GRAY)),
             tyre: normals.map(|n| shade(n, TYRE_GRAY)),
-            toward_sun_ugv: v3(&to_ugv(&sun)),
+            inv_toward_sun_ugv: v3(&to_ugv(&sun)).map(|c| 1.0 / c),
             body_to_ned: [0, 1, 2].map(|i| v3(&r.row(i).transpose())),
             ugv_cos_sin: (cos as f32, sin as f32),
             shadow_256: (256.0 * AMBIENT / (AMBIENT + (1.0 - AMBIENT) * -sun.z)).round() as u32,
