@@ -1,6 +1,7 @@
 //! The rays that may meet the UGV, [`LANES`] at a time: first the arithmetic of every lane's
-//! ray (the box's slabs, the plate's coordinates, the ground point and the shadow's test) in
-//! loops over arrays without branches, which the compiler turns into SIMD, then each pixel's
+//! ray (the box's slabs, the plate's coordinates, then, unless every lane meets the box, the
+//! ground point and the shadow's test) in loops over arrays without branches, which the
+//! compiler turns into SIMD (AVX2 where the CPU has it), then each pixel's
 //! gray from those with its texture loads. Each value comes from the same operations in the
 //! same order as it would for one ray on its own, so the order of the rays changes no pixel.
 
@@ -84,14 +85,14 @@ fn slabs(s: &FrameSetup, o: &V3, inv_e: &V3) -> (f32, bool, u8) {
     (near, near <= far && far > 0.0, axis)
 }
 
-/// The arithmetic of [`Hits`] for every lane of `rays`.
+/// The arithmetic of [`Hits`] for every lane of `rays`: the box, then, unless every lane meets
+/// it, the ground and the shadow.
 #[inline(always)]
 fn hits(s: &FrameSetup, rays: &Rays) -> Hits {
     let o = &s.ugv_origin;
     let mut h = Hits::default();
     for i in 0..LANES {
         let e = [rays.e[0][i], rays.e[1][i], rays.e[2][i]];
-        let d = [rays.d[0][i], rays.d[1][i], rays.d[2][i]];
         // The box.
         let (near, in_box, axis) = slabs(s, o, &reciprocal(&e));
         h.in_box[i] = in_box;
@@ -110,6 +111,14 @@ fn hits(s: &FrameSetup, rays: &Rays) -> Hits {
         h.across[i] = (right - s.marker_right_m) * s.inv_marker_side + 0.5;
         h.down[i] = (s.marker_forward_m - forward) * s.inv_marker_side + 0.5;
         h.height_m[i] = -(o[2] + near * e[2]);
+    }
+    if h.in_box.iter().all(|&b| b) {
+        // Every lane meets the UGV (as over the plate, low): no gray reads the ground.
+        return h;
+    }
+    for i in 0..LANES {
+        let e = [rays.e[0][i], rays.e[1][i], rays.e[2][i]];
+        let d = [rays.d[0][i], rays.d[1][i], rays.d[2][i]];
         // The ground.
         h.on_ground[i] = d[2] > 1e-6 && s.ground_visible;
         h.ground[i] = ground_footprint(s, &d);
@@ -144,14 +153,22 @@ impl Camera {
     #[inline(always)]
     fn grays_portable(&self, s: &FrameSetup, rays: &Rays, out: &mut [u8]) {
         let h = hits(s, rays);
+        // The marker's grays of every lane when one meets the plate from above.
+        let plate = (0..LANES).any(|i| h.in_box[i] && h.axis[i] == 2);
+        let marker = if plate {
+            self.marker.sample(s.marker_level, &h.across, &h.down)
+        } else {
+            [0.0; LANES]
+        };
         for (i, p) in out.iter_mut().enumerate() {
-            *p = self.gray(s, &h, i, rays.d[2][i]);
+            *p = self.gray(s, &h, i, rays.d[2][i], marker[i]);
         }
     }
 
-    /// The gray of lane `i` of `h`, whose NED ray's down component is `down`.
+    /// The gray of lane `i` of `h`, whose NED ray's down component is `down` and whose point
+    /// of the plate, if on the marker, has the marker's gray `marker`.
     #[inline(always)]
-    fn gray(&self, s: &FrameSetup, h: &Hits, i: usize, down: f32) -> u8 {
+    fn gray(&self, s: &FrameSetup, h: &Hits, i: usize, down: f32, marker: f32) -> u8 {
         if h.in_box[i] {
             if h.near[i] <= 0.0 {
                 // The camera is inside the box.
@@ -162,8 +179,7 @@ impl Camera {
                 // The top plate, from above.
                 let (across, down) = (h.across[i], h.down[i]);
                 if (0.0..1.0).contains(&across) && (0.0..1.0).contains(&down) {
-                    let gray = self.marker.sample(s.marker_level, across, down);
-                    return (gray + 0.5) as u8;
+                    return (marker + 0.5) as u8;
                 }
                 return PLATE_GRAY;
             }

@@ -114,18 +114,29 @@ impl ClampMips {
         (texels_per_pixel.log2().round() as usize).min(self.levels.len() - 1)
     }
 
-    /// Bilinear sample of `level` at (`s`, `t`) in [0, 1) across and down the image.
-    #[inline]
-    pub fn sample(&self, level: usize, s: f32, t: f32) -> f32 {
+    /// Bilinear samples of `level` at (`s[i]`, `t[i]`) in [0, 1) across and down the image,
+    /// `N` at a time: the coordinates of every point first (this vectorises), then the loads.
+    #[inline(always)]
+    pub fn sample<const N: usize>(&self, level: usize, s: &[f32; N], t: &[f32; N]) -> [f32; N] {
         let (w, h, texels) = &self.levels[level];
-        let x = (s * *w as f32 - 0.5).clamp(0.0, (*w - 1) as f32);
-        let y = (t * *h as f32 - 0.5).clamp(0.0, (*h - 1) as f32);
-        let (x0, y0) = (x as usize, y as usize);
-        let (x1, y1) = ((x0 + 1).min(*w - 1), (y0 + 1).min(*h - 1));
-        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-        let top = texels[y0 * w + x0] + (texels[y0 * w + x1] - texels[y0 * w + x0]) * fx;
-        let bottom = texels[y1 * w + x0] + (texels[y1 * w + x1] - texels[y1 * w + x0]) * fx;
-        top + (bottom - top) * fy
+        let mut at = [[0usize; 4]; N];
+        let (mut fx, mut fy) = ([0.0f32; N], [0.0f32; N]);
+        for i in 0..N {
+            let x = (s[i] * *w as f32 - 0.5).clamp(0.0, (*w - 1) as f32);
+            let y = (t[i] * *h as f32 - 0.5).clamp(0.0, (*h - 1) as f32);
+            let (x0, y0) = (x as usize, y as usize);
+            let (x1, y1) = ((x0 + 1).min(*w - 1), (y0 + 1).min(*h - 1));
+            (fx[i], fy[i]) = (x - x0 as f32, y - y0 as f32);
+            at[i] = [y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1];
+        }
+        let mut out = [0.0f32; N];
+        for i in 0..N {
+            let [t00, t01, t10, t11] = at[i].map(|k| texels[k]);
+            let top = t00 + (t01 - t00) * fx[i];
+            let bottom = t10 + (t11 - t10) * fx[i];
+            out[i] = top + (bottom - top) * fy[i];
+        }
+        out
     }
 }
 
@@ -484,9 +495,13 @@ mod tests {
         let clamp = ClampMips::new(&odd);
         let sides: Vec<_> = clamp.levels.iter().map(|(w, h, _)| (*w, *h)).collect();
         assert_eq!(sides, [(5, 3), (3, 2), (2, 1), (1, 1)]);
-        assert_eq!(clamp.sample(0, 0.5, 0.5), 100.0, "the centre texel");
-        assert_eq!(clamp.sample(0, 0.0, 0.0), 0.0, "clamped at the edge");
-        let between = clamp.sample(0, 0.4, 0.5);
+        assert_eq!(clamp.sample(0, &[0.5], &[0.5]), [100.0], "the centre texel");
+        assert_eq!(
+            clamp.sample(0, &[0.0], &[0.0]),
+            [0.0],
+            "clamped at the edge"
+        );
+        let [between] = clamp.sample(0, &[0.4], &[0.5]);
         assert!(
             (between - 75.0).abs() < 1e-3,
             "between texels 1 and 2 (x = 1.5): {between}"
