@@ -54,17 +54,21 @@ def test_bad_scenarios_and_suites_are_refused_with_one_line(tmp_path):
         assert lines and "--action-scale" in lines[0], run.stderr
 
 
-def test_the_pid_baseline_flies_with_a_larger_action_scale():
+def test_the_pid_baseline_lands_on_a_car_with_a_larger_action_scale_and_the_car_gains():
     # A UGV at 2-4.5 m/s outruns 2 m/s commands.
-    def pid(*extra):
+    def pid(*extra, trials=1):
         run = subprocess.run([EVALUATE_BIN, "--controller", "pid", "--scenario", str(SUITE / "fast.toml"),
-                              "--trials", "1", "--seed", "5100", "--json", *extra],
+                              "--trials", str(trials), "--seed", "5100", "--json", *extra],
                              capture_output=True, text=True, timeout=900, check=True)
         return json.loads(run.stdout)
     slow, quick = pid(), pid("--action-scale", "5,5,1")
     assert slow["successes"] == 0 and dict(slow["failures"]) == {"timeout": 1}, slow
-    # It stays nearer the UGV; it still loses the marker at these speeds (the suite's table).
+    # It stays nearer the UGV, but its track believes the UGV at 1.5 m/s at most.
     assert quick["distance_error_m"]["total"] < 0.6 * slow["distance_error_m"]["total"], (quick, slow)
+    assert quick["successes"] == 0, quick
+    # The car's gains (the track's bound at 5 m/s) land on it.
+    car = pid("--action-scale", "5,5,1", "--pid-params", str(ROOT / "pid" / "car.toml"), trials=5)
+    assert car["successes"] == 5 and car["landing_distance_m"]["mean"] < 0.3, car
     run = evaluate("--action-scale", "5,5,1", check=False)
     assert run.returncode == 1 and "in its contract" in run.stderr, run.stderr
 

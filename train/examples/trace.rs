@@ -5,6 +5,7 @@
 //! ```sh
 //! cargo run --release -p train --example trace -- --scenario b --seed 1001 --policy models/land-acl-td3.onnx
 //! cargo run --release -p train --example trace -- --scenario b --seed 1001 --controller-pid
+//! cargo run --release -p train --example trace -- --scenario scenarios/fast.toml --seed 5000 --controller-pid --action-scale 5,5,1
 //! ```
 
 use std::path::PathBuf;
@@ -20,7 +21,7 @@ use train::evaluate::{PidPilot, Pilot, PolicyPilot};
 #[derive(Debug, Parser)]
 #[command(about = "Print one evaluation trial step by step as CSV")]
 struct Args {
-    /// Scenario a or b.
+    /// A built-in scenario (a, b, basic, default, frontier) or a scenario file.
     #[arg(long, default_value = "a")]
     scenario: String,
     /// The trial's seed (evaluate's trial i of --seed S is seed S + i).
@@ -32,10 +33,16 @@ struct Args {
     /// Fly the PID baseline instead.
     #[arg(long)]
     controller_pid: bool,
+    /// The PID baseline's full command, N,E,D in m/s (a policy's is in its contract).
+    #[arg(long, value_delimiter = ',', num_args = 1, requires = "controller_pid")]
+    action_scale: Option<Vec<f32>>,
+    /// The PID baseline's gains and limits from a TOML file, as `evaluate --pid-params`.
+    #[arg(long, requires = "controller_pid")]
+    pid_params: Option<PathBuf>,
 }
 
 fn run(args: Args) -> Result<(), String> {
-    let scenario = Scenario::by_name(&args.scenario).map_err(|e| e.to_string())?;
+    let scenario = Scenario::named_or_file(&args.scenario).map_err(|e| e.to_string())?;
     let (params, mut pilot): (EnvParams, Box<dyn Pilot>) = match &args.policy {
         Some(path) if !args.controller_pid => {
             let policy = Policy::load(path).map_err(|e| e.to_string())?;
@@ -43,8 +50,18 @@ fn run(args: Args) -> Result<(), String> {
             (params, Box::new(PolicyPilot(policy)))
         }
         _ => {
-            let params = EnvParams::default();
-            let pid = PidPilot::new(PidParams::default(), &params);
+            let mut params = EnvParams::default();
+            if let Some(scale) = &args.action_scale {
+                params.action_scale_m_s = match scale[..] {
+                    [n, e, d] if [n, e, d].iter().all(|v| v.is_finite() && *v > 0.0) => [n, e, d],
+                    _ => return Err("--action-scale takes three speeds > 0, N,E,D in m/s".into()),
+                };
+            }
+            let gains = match &args.pid_params {
+                Some(path) => PidParams::load(path).map_err(|e| format!("--pid-params: {e}"))?,
+                None => PidParams::default(),
+            };
+            let pid = PidPilot::new(gains, &params);
             (params, Box::new(pid))
         }
     };

@@ -49,6 +49,9 @@ pub struct PidParams {
     /// Frames the marker may be missing before the controller counts it as lost and searches
     /// (default 2: a missed frame or two keeps the last vertical command).
     pub lost_after_frames: u32,
+    /// The track's bound on the UGV's estimated speed, m/s (default 1.5: the paper's UGV tops
+    /// out at 1 m/s; a car needs its own top speed here, and an action scale above it).
+    pub ugv_speed_limit_m_s: f64,
 }
 
 impl Default for PidParams {
@@ -63,7 +66,19 @@ impl Default for PidParams {
             search_speed_m_s: 0.5,
             search_height_m: 2.5,
             lost_after_frames: 2,
+            ugv_speed_limit_m_s: TrackParams::default().target_speed_limit_m_s,
         }
+    }
+}
+
+impl PidParams {
+    /// Gains and limits from a TOML file of these fields (the others keep their defaults);
+    /// errors are one line naming the file.
+    pub fn load(path: &std::path::Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+        toml::from_str(&text)
+            .map_err(|e: toml::de::Error| format!("{}: {}", path.display(), e.message().trim()))
     }
 }
 
@@ -81,9 +96,16 @@ impl PidController {
     /// `action_scale_m_s` (N, E, D) into velocities.
     pub fn new(params: PidParams, camera: Pinhole, action_scale_m_s: [f32; 3], dt_s: f64) -> Self {
         Self {
-            params,
             action_scale_m_s,
-            track: MarkerTrack::new(TrackParams::default(), camera, dt_s),
+            track: MarkerTrack::new(
+                TrackParams {
+                    target_speed_limit_m_s: params.ugv_speed_limit_m_s,
+                    ..TrackParams::default()
+                },
+                camera,
+                dt_s,
+            ),
+            params,
             last_down_m_s: 0.0,
         }
     }
@@ -144,13 +166,14 @@ mod tests {
     use nalgebra::{UnitQuaternion, Vector3};
 
     /// The pixel coordinates below are for this 320x240, 120 deg camera.
+    const CAMERA: Pinhole = Pinhole {
+        width_px: 320,
+        height_px: 240,
+        fov_deg: 120.0,
+    };
+
     fn controller() -> PidController {
-        let camera = Pinhole {
-            width_px: 320,
-            height_px: 240,
-            fov_deg: 120.0,
-        };
-        PidController::new(PidParams::default(), camera, [2.0, 2.0, 1.0], 0.1)
+        PidController::new(PidParams::default(), CAMERA, [2.0, 2.0, 1.0], 0.1)
     }
 
     fn vehicle(velocity_north_m_s: f64, range_m: Option<f64>) -> VehicleState {
@@ -210,5 +233,27 @@ mod tests {
         );
         let searching = pid.act(&LvsOutput::lost_for(6), &moving);
         assert!(searching[2] < 0.0, "{searching:?}");
+    }
+
+    #[test]
+    fn follows_a_car_only_as_fast_as_its_ugv_speed_limit() {
+        // The marker centred under a UAV flying 4 m/s north, a 5 m/s scale: the track sees a
+        // UGV at 4 m/s, but the default bound believes only 1.5 m/s of it.
+        let fly = |ugv_speed_limit_m_s: f64| {
+            let params = PidParams {
+                ugv_speed_limit_m_s,
+                ..PidParams::default()
+            };
+            let mut pid = PidController::new(params, CAMERA, [5.0, 5.0, 1.0], 0.1);
+            let car = vehicle(4.0, Some(2.0));
+            let mut action = [0.0; 3];
+            for _ in 0..100 {
+                action = pid.act(&LvsOutput::found_at([159.5, 119.5]), &car);
+            }
+            action[0] * 5.0
+        };
+        let (paper_m_s, car_m_s) = (fly(1.5), fly(5.0));
+        assert!(paper_m_s < 2.5, "falls behind: {paper_m_s} m/s");
+        assert!((car_m_s - 4.0).abs() < 0.05, "keeps up: {car_m_s} m/s");
     }
 }

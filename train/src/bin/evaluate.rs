@@ -176,12 +176,7 @@ impl Flyer {
                 }
                 let pid = match &cli.pid_params {
                     Some(path) => {
-                        let text = std::fs::read_to_string(path).with_context(|| {
-                            format!("--pid-params: cannot read {}", path.display())
-                        })?;
-                        toml::from_str(&text).map_err(|e: toml::de::Error| {
-                            anyhow::anyhow!("--pid-params {}: {}", path.display(), e.message())
-                        })?
+                        PidParams::load(path).map_err(|e| anyhow::anyhow!("--pid-params: {e}"))?
                     }
                     None => PidParams::default(),
                 };
