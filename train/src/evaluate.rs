@@ -197,7 +197,8 @@ pub fn fly_trial(
 }
 
 /// Flies `trials` trials (trial i: seed `seed + i`) on `threads` threads; each thread builds
-/// its env from `env_params` and its pilot with `make_pilot`. Results in trial order;
+/// its env from `env_params` with the scenario's own time limit (as sitl flies it; the env's
+/// `max_episode_s` is training's) and its pilot with `make_pilot`. Results in trial order;
 /// `progress` is called after each trial.
 pub fn run_trials<P: Pilot>(
     env_params: &EnvParams,
@@ -211,6 +212,10 @@ pub fn run_trials<P: Pilot>(
     if trials == 0 {
         return Err(EvaluateError::NoTrials);
     }
+    let env_params = EnvParams {
+        max_episode_s: scenario.time_limit_s,
+        ..env_params.clone()
+    };
     let next = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Trial>>> = Mutex::new(vec![None; trials]);
     let worker = || -> Result<(), EvaluateError> {
@@ -511,6 +516,35 @@ mod tests {
             assert!(json.get(key).is_some(), "{key}: {json}");
         }
         assert!(matches!(summary(0, 1), Err(EvaluateError::NoTrials)));
+    }
+
+    /// Holds its position: every flight times out.
+    struct Hover;
+
+    impl Pilot for Hover {
+        fn reset(&mut self) {}
+        fn act(&mut self, _env: &LandingEnv, _obs: &[f32]) -> Result<[f32; 3], String> {
+            Ok([0.0; 3])
+        }
+    }
+
+    #[test]
+    fn a_trial_ends_at_its_scenarios_time_limit_not_the_training_envs() {
+        let env = EnvParams::default();
+        assert_eq!(env.max_episode_s, Scenario::a().time_limit_s);
+        for time_limit_s in [2.0, 45.0] {
+            let scenario = Scenario {
+                time_limit_s,
+                ..Scenario::a()
+            };
+            let trials = run_trials(&env, &scenario, 1, 3, 1, &|| Ok(Hover), &|| {}).unwrap();
+            assert_eq!(trials[0].end.reason, EndReason::Timeout);
+            let duration_s = trials[0].duration_s();
+            assert!(
+                (duration_s - time_limit_s).abs() <= env.control_dt_s() + 1e-9,
+                "{duration_s} s against {time_limit_s} s"
+            );
+        }
     }
 
     #[test]

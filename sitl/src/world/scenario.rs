@@ -196,8 +196,9 @@ pub enum ScenarioError {
 }
 
 /// The common part of every built-in scenario: the paper's start altitude, success radius and
-/// wind burst length, a time limit of 60 s (a UGV at 1 m/s covers 60 m, well inside the 100 m
-/// arena), a 15 m ceiling (the rangefinder's reach), and no UGV motion or wind.
+/// wind burst length, a time limit of 30 s (the training env's episodes; a landing from 3.5 m
+/// at 1 m/s needs under 10 s), a 15 m ceiling (the rangefinder's reach), and no UGV motion or
+/// wind.
 fn still() -> Scenario {
     Scenario {
         name: String::new(),
@@ -214,7 +215,7 @@ fn still() -> Scenario {
         wind_max_burst_s: 2.0,
         wind_gust_force: false,
         ugv_start_altitude_m: 3.5,
-        time_limit_s: 60.0,
+        time_limit_s: 30.0,
         arena_radius_m: 100.0,
         ceiling_m: 15.0,
         success_radius_m: 0.8,
