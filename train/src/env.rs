@@ -477,7 +477,7 @@ impl LandingEnv {
         self.last_action = [0.0; 3];
         self.lvs.reset();
         self.observer.reset();
-        if self.params.camera.noise_std > 0.0 {
+        if self.params.camera.noise_std > 0.0 || spec.sensor_noise_std > 0.0 {
             self.camera = self.camera_at_start.clone();
         }
         self.take_off();
@@ -910,6 +910,27 @@ mod tests {
         env.reset(&spec("a", 9), 9);
         run(&mut env, |_| [0.0, 0.0, 1.0]);
         assert_eq!(env.reset(&spec("b", 5), 5), a.0);
+    }
+
+    #[test]
+    fn a_scenarios_sensor_noise_restarts_every_episode() {
+        // Dusk's noise: an episode does not depend on the episodes the env flew before it.
+        let dusk = |seed: u64| EpisodeSpec {
+            light_gain: 0.35,
+            sensor_noise_std: 4.0,
+            ..spec("b", seed)
+        };
+        let record = |env: &mut LandingEnv| {
+            let first = env.reset(&dusk(5), 5);
+            (first, run(env, chase_action))
+        };
+        let fresh = record(&mut env(ObservationLayout::Lvs9AltVel));
+        let mut reused = env(ObservationLayout::Lvs9AltVel);
+        reused.reset(&dusk(8), 8);
+        for _ in 0..10 {
+            reused.step([0.0, 0.0, 0.0]);
+        }
+        assert_eq!(record(&mut reused), fresh);
     }
 
     #[test]
