@@ -530,9 +530,16 @@ mod tests {
 
     #[test]
     fn a_trial_ends_at_its_scenarios_time_limit_not_the_training_envs() {
-        let env = EnvParams::default();
-        assert_eq!(env.max_episode_s, Scenario::a().time_limit_s);
-        for time_limit_s in [2.0, 45.0] {
+        // The built-in scenarios end where training's episodes do.
+        assert_eq!(
+            EnvParams::default().max_episode_s,
+            Scenario::a().time_limit_s
+        );
+        let env = EnvParams {
+            max_episode_s: 5.0,
+            ..EnvParams::default()
+        };
+        for time_limit_s in [2.0, 8.0] {
             let scenario = Scenario {
                 time_limit_s,
                 ..Scenario::a()
