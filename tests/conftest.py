@@ -42,6 +42,24 @@ OFFBOARD = PX4_MAIN_OFFBOARD << 16
 VELOCITY_ONLY = 3527  # type_mask: use vx, vy, vz; ignore position, acceleration, yaw, yaw rate
 
 
+# Scenario a's fields (sitl/src/world/scenario.rs), for tests that need a scenario file of it
+# with some fields changed: `scenario_toml(name, time_limit_s=120.0)`.
+SCENARIO_A = {
+    "ugv_speed_m_s": [0.6, 0.6], "ugv_speed_limits_m_s": [0.2, 1.0], "ugv_accel_m_s2": [0.0, 0.0],
+    "ugv_accel_period_s": [5.0, 5.0], "ugv_turn_rate_rad_s": [0.0, 0.0], "ugv_start_north_m": [1.5, 1.5],
+    "ugv_start_east_m": [0.0, 0.0], "ugv_start_heading_rad": [0.0, 0.0], "wind_max_speed_m_s": [0.0, 0.0],
+    "wind_max_burst_s": 2.0, "wind_gust_force": False, "ugv_start_altitude_m": 3.5, "time_limit_s": 30.0,
+    "arena_radius_m": 100.0, "ceiling_m": 15.0, "success_radius_m": 0.8,
+}
+
+
+def scenario_toml(name, **fields):
+    """A scenario file's text: scenario a with `fields` changed."""
+    def value(v):
+        return str(v).lower() if isinstance(v, bool) else str(v)
+    return "".join(f'{key} = {value(v)}\n' for key, v in {"name": f'"{name}"', **SCENARIO_A, **fields}.items())
+
+
 def wall(sim_s, speed=SPEED):
     """Wall seconds for `sim_s` simulated seconds at `speed`, with slack for a loaded machine."""
     return sim_s / speed * 1.5 + 1.0

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import scenario_toml
+
 ROOT = Path(__file__).resolve().parent.parent
 EVALUATE_BIN = os.environ.get("EVALUATE_BIN", str(ROOT / "target" / "debug" / "evaluate"))
 SHIPPED = ROOT / "models" / "land-acl-td3.onnx"
@@ -47,25 +49,8 @@ def test_the_baseline_refuses_bad_arguments_with_one_line():
         assert run.stderr.strip().splitlines()[-1].startswith("sb3_baseline.py: error:")
 
 
-STILL_UGV = """
-name = "still"
-ugv_speed_m_s = [0.0, 0.0]
-ugv_speed_limits_m_s = [0.0, 1.0]
-ugv_accel_m_s2 = [0.0, 0.0]
-ugv_accel_period_s = [5.0, 5.0]
-ugv_turn_rate_rad_s = [0.0, 0.0]
-ugv_start_north_m = [1.0, 1.0]
-ugv_start_east_m = [0.0, 0.0]
-ugv_start_heading_rad = [0.0, 0.0]
-wind_max_speed_m_s = [0.0, 0.0]
-wind_max_burst_s = 2.0
-wind_gust_force = false
-ugv_start_altitude_m = 1.5
-time_limit_s = 10.0
-arena_radius_m = 100.0
-ceiling_m = 15.0
-success_radius_m = 0.8
-"""
+STILL_UGV = scenario_toml("still", ugv_speed_m_s=[0.0, 0.0], ugv_speed_limits_m_s=[0.0, 1.0],
+                          ugv_start_north_m=[1.0, 1.0], ugv_start_altitude_m=1.5, time_limit_s=10.0)
 
 
 def flight(model, env):

@@ -9,7 +9,7 @@ import time
 
 from pymavlink import mavutil
 
-from conftest import HOLD, LAND, M, OFFBOARD, RTL, SITL_BIN, wall
+from conftest import HOLD, LAND, M, OFFBOARD, RTL, SITL_BIN, scenario_toml, wall
 
 # MAV_PARAM_ERROR (pymavlink 2.4.50 has the PARAM_ERROR message but not this enum's names).
 MAV_PARAM_ERROR_DOES_NOT_EXIST, MAV_PARAM_ERROR_VALUE_OUT_OF_RANGE, MAV_PARAM_ERROR_TYPE_MISMATCH = 1, 2, 7
@@ -163,32 +163,11 @@ def test_parameters_list_read_set_and_errors(sitl):
     assert m.param_value == 2.0, "a refused set must not change the value"
 
 
-# Scenario a with time for a whole workflow: a's 30 s from the UGV's start end a slow run's
-# offboard, failsafe, return and landing before touchdown.
-SCENARIO_A_120_S = """name = "a-120s"
-ugv_speed_m_s = [0.6, 0.6]
-ugv_speed_limits_m_s = [0.2, 1.0]
-ugv_accel_m_s2 = [0.0, 0.0]
-ugv_accel_period_s = [5.0, 5.0]
-ugv_turn_rate_rad_s = [0.0, 0.0]
-ugv_start_north_m = [1.5, 1.5]
-ugv_start_east_m = [0.0, 0.0]
-ugv_start_heading_rad = [0.0, 0.0]
-wind_max_speed_m_s = [0.0, 0.0]
-wind_max_burst_s = 2.0
-wind_gust_force = false
-ugv_start_altitude_m = 3.5
-time_limit_s = 120.0
-arena_radius_m = 100.0
-ceiling_m = 15.0
-success_radius_m = 0.8
-"""
-
-
 def test_takeoff_offboard_velocity_failsafe_land_and_auto_disarm(start_sitl, tmp_path):
-    """The whole PX4 offboard workflow a companion computer relies on."""
+    """The whole PX4 offboard workflow a companion computer relies on. Scenario a of 120 s: its
+    30 s from the UGV's start can end a slow run's return and landing before the touchdown."""
     scenario = tmp_path / "a-120s.toml"
-    scenario.write_text(SCENARIO_A_120_S)
+    scenario.write_text(scenario_toml("a-120s", time_limit_s=120.0))
     sitl = start_sitl("--scenario", str(scenario), "--seed", "0")
     start = sitl.take_off_to(3.5)
     # Stream first, then switch: PX4 refuses OFFBOARD without a fresh setpoint stream.
