@@ -14,9 +14,8 @@ use std::process::ExitCode;
 use clap::Parser;
 use policy::Policy;
 use sitl::world::Scenario;
-use train::baseline::PidParams;
 use train::env::{EnvParams, LandingEnv};
-use train::evaluate::{PidPilot, Pilot, PolicyPilot};
+use train::evaluate::{pid_setup, PidPilot, Pilot, PolicyPilot};
 
 #[derive(Debug, Parser)]
 #[command(about = "Print one evaluation trial step by step as CSV")]
@@ -50,17 +49,8 @@ fn run(args: Args) -> Result<(), String> {
             (params, Box::new(PolicyPilot(policy)))
         }
         _ => {
-            let mut params = EnvParams::default();
-            if let Some(scale) = &args.action_scale {
-                params.action_scale_m_s = match scale[..] {
-                    [n, e, d] if [n, e, d].iter().all(|v| v.is_finite() && *v > 0.0) => [n, e, d],
-                    _ => return Err("--action-scale takes three speeds > 0, N,E,D in m/s".into()),
-                };
-            }
-            let gains = match &args.pid_params {
-                Some(path) => PidParams::load(path).map_err(|e| format!("--pid-params: {e}"))?,
-                None => PidParams::default(),
-            };
+            let (params, gains) =
+                pid_setup(args.action_scale.as_deref(), args.pid_params.as_deref())?;
             let pid = PidPilot::new(gains, &params);
             (params, Box::new(pid))
         }

@@ -55,6 +55,27 @@ impl PidPilot {
     }
 }
 
+/// The PID baseline's env and gains as the command line gives them: `--action-scale N,E,D`
+/// (m/s at a full command) and `--pid-params FILE` (TOML), each absent for the defaults. The
+/// errors are one line naming the flag.
+pub fn pid_setup(
+    action_scale_m_s: Option<&[f32]>,
+    pid_params: Option<&Path>,
+) -> Result<(EnvParams, PidParams), String> {
+    let mut env = EnvParams::default();
+    if let Some(scale) = action_scale_m_s {
+        env.action_scale_m_s = match *scale {
+            [n, e, d] if [n, e, d].iter().all(|v| v.is_finite() && *v > 0.0) => [n, e, d],
+            _ => return Err("--action-scale takes three speeds > 0, N,E,D in m/s".into()),
+        };
+    }
+    let pid = match pid_params {
+        Some(path) => PidParams::load(path).map_err(|e| format!("--pid-params: {e}"))?,
+        None => PidParams::default(),
+    };
+    Ok((env, pid))
+}
+
 impl Pilot for PidPilot {
     fn reset(&mut self) {
         self.0.reset();

@@ -16,7 +16,9 @@ use policy::Policy;
 use sitl::world::Scenario;
 use train::baseline::PidParams;
 use train::env::{EnvParams, LandingEnv, LensFile};
-use train::evaluate::{run_trials, write_trials_csv, PidPilot, Pilot, PolicyPilot, Summary, Trial};
+use train::evaluate::{
+    pid_setup, run_trials, write_trials_csv, PidPilot, Pilot, PolicyPilot, Summary, Trial,
+};
 use train::plots;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -47,7 +49,8 @@ struct Cli {
     action_scale: Option<Vec<f32>>,
     /// The PID baseline's gains and limits from a TOML file (`kp`, `lead_s`, `descent_m_s`,
     /// `centred_radius_m`, `centred_per_m`, `commit_height_m`, `search_speed_m_s`,
-    /// `search_height_m`, `lost_after_frames`; those left out keep their defaults).
+    /// `search_height_m`, `lost_after_frames`, `ugv_speed_limit_m_s`; those left out keep their
+    /// defaults; `pid/car.toml` is for a car).
     #[arg(long, value_name = "FILE")]
     pid_params: Option<PathBuf>,
     /// The scenario: the test scenarios of paper 4.2, `a` (straight, 0.6 m/s) and `b` (curve,
@@ -165,21 +168,8 @@ impl Flyer {
     fn without_lens(cli: &Cli) -> anyhow::Result<Self> {
         match (&cli.policy, cli.controller) {
             (_, Some(Controller::Pid)) => {
-                let mut env = EnvParams::default();
-                if let Some(scale) = &cli.action_scale {
-                    env.action_scale_m_s = match scale[..] {
-                        [n, e, d] if [n, e, d].iter().all(|v| v.is_finite() && *v > 0.0) => {
-                            [n, e, d]
-                        }
-                        _ => bail!("--action-scale takes three speeds > 0, N,E,D in m/s"),
-                    };
-                }
-                let pid = match &cli.pid_params {
-                    Some(path) => {
-                        PidParams::load(path).map_err(|e| anyhow::anyhow!("--pid-params: {e}"))?
-                    }
-                    None => PidParams::default(),
-                };
+                let (env, pid) = pid_setup(cli.action_scale.as_deref(), cli.pid_params.as_deref())
+                    .map_err(anyhow::Error::msg)?;
                 Ok(Flyer::Pid { env, pid })
             }
             (Some(_), None) if cli.action_scale.is_some() => {
