@@ -91,10 +91,19 @@ fn check(path: &Path, obs: Option<String>, runs: u32) -> anyhow::Result<bool> {
     );
     println!("input: {INPUT_NAME} [1, {n}] f32 (the file declares [batch, {n}])");
     println!("output: {OUTPUT_NAME} [1, 3] f32, tanh, (north, east, down) in {ACTION_FRAME}");
-    println!(
-        "action scale: {},{},{} m/s (velocity_ned_m_s = clamp(action, -1, 1) * scale)",
-        s[0], s[1], s[2]
-    );
+    let f = c.action_fine_scale_m_s;
+    if f == s {
+        println!(
+            "action scale: {},{},{} m/s (velocity_ned_m_s = clamp(action, -1, 1) * scale)",
+            s[0], s[1], s[2]
+        );
+    } else {
+        println!(
+            "action scale: {},{},{} m/s at a full command, {},{},{} m/s per unit near zero \
+             (velocity_ned_m_s = fine * a + (scale - fine) * a^3, a = clamp(action, -1, 1))",
+            s[0], s[1], s[2], f[0], f[1], f[2]
+        );
+    }
     println!("control rate: {} Hz", c.control_rate_hz);
     println!(
         "camera: {}x{} px, {} deg horizontal field of view",

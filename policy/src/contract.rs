@@ -12,6 +12,7 @@ use crate::{PolicyError, ACTION_FRAME};
 pub mod keys {
     pub const LAYOUT: &str = "landing.layout";
     pub const ACTION_SCALE_M_S: &str = "landing.action_scale_m_s";
+    pub const ACTION_FINE_SCALE_M_S: &str = "landing.action_fine_scale_m_s";
     pub const ACTION_FRAME: &str = "landing.action_frame";
     pub const CONTROL_RATE_HZ: &str = "landing.control_rate_hz";
     pub const CAMERA_WIDTH_PX: &str = "landing.camera_width_px";
@@ -33,8 +34,14 @@ pub struct Contract {
     /// The observation the network reads, in order (`landing.layout`).
     pub layout: ObservationLayout,
     /// Velocity per unit action, m/s, for (north, east, down) (`landing.action_scale_m_s`, e.g.
-    /// "2,2,1"): the PX4 velocity limits the actor was trained under.
+    /// "2,2,1"): the velocity of a full command (+-1), the PX4 velocity limits the actor was
+    /// trained under.
     pub action_scale_m_s: [f32; 3],
+    /// Velocity per unit action near zero, m/s, for (north, east, down)
+    /// (`landing.action_fine_scale_m_s`; a file without the key: `action_scale_m_s`, the
+    /// linear map). Each in (0, `action_scale_m_s`]; below it, the map is the cubic of
+    /// [`Contract::velocity_ned_m_s`]: fine commands near hover, the full scale at +-1.
+    pub action_fine_scale_m_s: [f32; 3],
     /// Actions per second the policy was trained at (`landing.control_rate_hz`).
     pub control_rate_hz: f64,
     /// Camera image width the LVS state was computed from, pixels (`landing.camera_width_px`).
@@ -58,6 +65,7 @@ impl Contract {
     /// The contract as ONNX `metadata_props` entries (key, value), in a fixed order.
     pub fn to_metadata(&self) -> Vec<(String, String)> {
         let s = self.action_scale_m_s;
+        let f = self.action_fine_scale_m_s;
         let mut out = vec![
             (keys::LAYOUT, self.layout.name().to_string()),
             (
@@ -75,6 +83,15 @@ impl Contract {
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))
         .collect::<Vec<_>>();
+        if f != s {
+            out.insert(
+                2,
+                (
+                    keys::ACTION_FINE_SCALE_M_S.to_string(),
+                    format!("{},{},{}", f[0], f[1], f[2]),
+                ),
+            );
+        }
         out.extend(
             self.provenance
                 .iter()
@@ -111,26 +128,20 @@ impl Contract {
                 format!("unsupported frame {frame:?} (only {ACTION_FRAME:?})"),
             ));
         }
-        let scale_text = get(keys::ACTION_SCALE_M_S)?;
-        let scale: Vec<f32> = scale_text
-            .split(',')
-            .map(|v| v.trim().parse::<f32>())
-            .collect::<Result<_, _>>()
-            .map_err(|e| {
-                PolicyError::metadata(keys::ACTION_SCALE_M_S, format!("{scale_text:?}: {e}"))
-            })?;
-        let action_scale_m_s: [f32; 3] = scale.as_slice().try_into().map_err(|_| {
-            PolicyError::metadata(
-                keys::ACTION_SCALE_M_S,
-                format!("{scale_text:?}: expected 3 comma-separated values"),
-            )
-        })?;
-        if !action_scale_m_s.iter().all(|v| v.is_finite() && *v > 0.0) {
-            return Err(PolicyError::metadata(
-                keys::ACTION_SCALE_M_S,
-                format!("{scale_text:?}: every scale must be finite and > 0"),
-            ));
-        }
+        let action_scale_m_s = speeds(keys::ACTION_SCALE_M_S, get(keys::ACTION_SCALE_M_S)?)?;
+        let action_fine_scale_m_s = match get(keys::ACTION_FINE_SCALE_M_S) {
+            Err(_) => action_scale_m_s,
+            Ok(text) => {
+                let fine = speeds(keys::ACTION_FINE_SCALE_M_S, text)?;
+                if fine.iter().zip(&action_scale_m_s).any(|(f, s)| f > s) {
+                    return Err(PolicyError::metadata(
+                        keys::ACTION_FINE_SCALE_M_S,
+                        format!("{text:?}: no fine scale may exceed its action scale"),
+                    ));
+                }
+                fine
+            }
+        };
         let positive = |key: &str| -> Result<f64, PolicyError> {
             let v: f64 = parse(key, get(key)?)?;
             if v.is_finite() && v > 0.0 {
@@ -175,6 +186,7 @@ impl Contract {
         Ok(Contract {
             layout,
             action_scale_m_s,
+            action_fine_scale_m_s,
             control_rate_hz: positive(keys::CONTROL_RATE_HZ)?,
             camera_width_px: pixels(keys::CAMERA_WIDTH_PX)?,
             camera_height_px: pixels(keys::CAMERA_HEIGHT_PX)?,
@@ -196,12 +208,62 @@ impl Contract {
     }
 
     /// The velocity command for an action: each component clamped to [-1, 1] (the tanh range)
-    /// and multiplied by `action_scale_m_s`. The action's components are (north, east, down) in
-    /// local NED, so the result is a local-NED velocity in m/s (down positive), ready for
-    /// SET_POSITION_TARGET_LOCAL_NED. A NaN component stays NaN: check [`Policy::act`]'s result.
+    /// and mapped to `f a + (s - f) a^3` m/s, with `s` of `action_scale_m_s` and `f` of
+    /// `action_fine_scale_m_s` (with `f = s`, the linear `s a`). The action's components are
+    /// (north, east, down) in local NED, so the result is a local-NED velocity in m/s (down
+    /// positive), ready for SET_POSITION_TARGET_LOCAL_NED. A NaN component stays NaN: check
+    /// [`Policy::act`]'s result.
     pub fn velocity_ned_m_s(&self, action: [f32; 3]) -> [f32; 3] {
-        std::array::from_fn(|i| action[i].clamp(-1.0, 1.0) * self.action_scale_m_s[i])
+        std::array::from_fn(|i| {
+            let (s, f) = (self.action_scale_m_s[i], self.action_fine_scale_m_s[i]);
+            let a = action[i].clamp(-1.0, 1.0);
+            if f == s {
+                a * s
+            } else {
+                f * a + (s - f) * a * a * a
+            }
+        })
     }
+
+    /// The action whose [`Contract::velocity_ned_m_s`] is `velocity_ned_m_s`, each component
+    /// clamped to [-1, 1]: how a controller that computes velocities (the PID baseline) speaks
+    /// this contract.
+    pub fn action_for_velocity_ned_m_s(&self, velocity_ned_m_s: [f64; 3]) -> [f32; 3] {
+        std::array::from_fn(|i| {
+            let s = f64::from(self.action_scale_m_s[i]);
+            let f = f64::from(self.action_fine_scale_m_s[i]);
+            let v = velocity_ned_m_s[i];
+            let a = if f == s {
+                v / s
+            } else {
+                // f a + c a^3 = v with f, c > 0 has one real root (Cardano).
+                let c = s - f;
+                let (p, q) = (f / c, -v / c);
+                let root = (q * q / 4.0 + p * p * p / 27.0).sqrt();
+                (-q / 2.0 + root).cbrt() + (-q / 2.0 - root).cbrt()
+            };
+            a.clamp(-1.0, 1.0) as f32
+        })
+    }
+}
+
+/// Three comma-separated speeds, each finite and > 0 (m/s, N, E, D).
+fn speeds(key: &str, text: &str) -> Result<[f32; 3], PolicyError> {
+    let values: Vec<f32> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| PolicyError::metadata(key, format!("{text:?}: {e}")))?;
+    let values: [f32; 3] = values.as_slice().try_into().map_err(|_| {
+        PolicyError::metadata(key, format!("{text:?}: expected 3 comma-separated values"))
+    })?;
+    if !values.iter().all(|v| v.is_finite() && *v > 0.0) {
+        return Err(PolicyError::metadata(
+            key,
+            format!("{text:?}: every scale must be finite and > 0"),
+        ));
+    }
+    Ok(values)
 }
 
 fn parse<T: FromStr>(key: &str, text: &str) -> Result<T, PolicyError>
@@ -220,6 +282,7 @@ mod tests {
         Contract {
             layout: ObservationLayout::Lvs9AltVel,
             action_scale_m_s: [2.0, 2.0, 1.0],
+            action_fine_scale_m_s: [2.0, 2.0, 1.0],
             control_rate_hz: 30.0,
             camera_width_px: 320,
             camera_height_px: 240,
@@ -242,8 +305,11 @@ mod tests {
         assert!(meta.contains(&("landing.action_frame".into(), "local_ned".into())));
         assert!(meta.contains(&("provenance.algo".into(), "td3".into())));
         assert_eq!(Contract::from_metadata(&meta).unwrap(), c);
+        // A linear map writes no fine scale: files from before the key read as they were.
+        assert!(!meta.iter().any(|(k, _)| k == keys::ACTION_FINE_SCALE_M_S));
         let odd = Contract {
             action_scale_m_s: [0.1, 1.0 / 3.0, 2.5e-3],
+            action_fine_scale_m_s: [0.05, 1.0 / 3.0, 1e-3],
             control_rate_hz: 1.0 / 7.0,
             camera_fov_deg: 87.123456789,
             marker_side_m: 0.3,
@@ -279,6 +345,9 @@ mod tests {
             (keys::ACTION_SCALE_M_S, "2,2"),
             (keys::ACTION_SCALE_M_S, "2,x,1"),
             (keys::ACTION_SCALE_M_S, "2,-2,1"),
+            (keys::ACTION_FINE_SCALE_M_S, "2,2"),
+            (keys::ACTION_FINE_SCALE_M_S, "2,0,1"),
+            (keys::ACTION_FINE_SCALE_M_S, "2,3,1"),
             (keys::ACTION_FRAME, "body_frd"),
             (keys::CONTROL_RATE_HZ, "fast"),
             (keys::CONTROL_RATE_HZ, "0"),
@@ -289,6 +358,10 @@ mod tests {
             (keys::MARKER_SIDE_M, "NaN"),
         ];
         for (key, value) in bad {
+            let mut meta = meta.clone();
+            if !meta.iter().any(|(k, _)| k == key) {
+                meta.push((key.to_string(), String::new()));
+            }
             let changed: Vec<_> = meta
                 .iter()
                 .map(|(k, v)| {
@@ -315,5 +388,32 @@ mod tests {
         let c = contract();
         assert_eq!(c.velocity_ned_m_s([0.5, -0.25, 1.0]), [1.0, -0.5, 1.0]);
         assert_eq!(c.velocity_ned_m_s([3.0, -7.0, -1.5]), [2.0, -2.0, -1.0]);
+        assert_eq!(
+            c.action_for_velocity_ned_m_s([1.0, -0.5, 3.0]),
+            [0.5, -0.25, 1.0]
+        );
+    }
+
+    #[test]
+    fn a_fine_scale_bends_the_map_to_the_full_scale_at_one_and_the_inverse_undoes_it() {
+        let c = Contract {
+            action_scale_m_s: [5.0, 5.0, 1.0],
+            action_fine_scale_m_s: [2.0, 2.0, 1.0],
+            ..contract()
+        };
+        // 2 a + 3 a^3 north and east, the linear a down.
+        assert_eq!(c.velocity_ned_m_s([1.0, -1.0, 0.5]), [5.0, -5.0, 0.5]);
+        assert_eq!(c.velocity_ned_m_s([0.5, 0.0, 9.0]), [1.375, 0.0, 1.0]);
+        let [n, ..] = c.velocity_ned_m_s([0.01, 0.0, 0.0]);
+        assert!((n - 0.02).abs() < 1e-5, "{n}: 2 m/s per unit near zero");
+        for a in [-1.0, -0.73, -0.2, -1e-3, 0.0, 0.05, 0.4, 0.99] {
+            let v = c.velocity_ned_m_s([a, a, a]).map(f64::from);
+            let back = c.action_for_velocity_ned_m_s(v);
+            assert!(back.iter().all(|b| (b - a).abs() < 1e-5), "{a}: {back:?}");
+        }
+        assert_eq!(
+            c.action_for_velocity_ned_m_s([9.0, -9.0, 0.0]),
+            [1.0, -1.0, 0.0]
+        );
     }
 }

@@ -306,7 +306,8 @@ fn model_proto(mlp: &Mlp, contract: &Contract, n_obs: usize) -> pb::ModelProto {
         producer_name: PRODUCER_NAME.into(),
         producer_version: env!("CARGO_PKG_VERSION").into(),
         doc_string: "Landing policy actor: obs -> tanh action (north, east, down), \
-                     scaled by landing.action_scale_m_s to a local-NED velocity"
+                     mapped to a local-NED velocity by landing.action_scale_m_s (and \
+                     landing.action_fine_scale_m_s where present)"
             .into(),
         graph: Some(graph),
         metadata_props: contract

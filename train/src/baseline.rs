@@ -19,6 +19,7 @@
 use lvs::track::{MarkerTrack, Pinhole, TrackParams, VehicleState};
 use lvs::LvsOutput;
 use nalgebra::Vector2;
+use policy::Contract;
 use serde::{Deserialize, Serialize};
 
 /// The gains and limits, with the values the baseline was tuned to (`evaluate --controller
@@ -86,17 +87,18 @@ impl PidParams {
 #[derive(Clone, Debug)]
 pub struct PidController {
     params: PidParams,
-    action_scale_m_s: [f32; 3],
+    /// How its velocities become actions (the action map of the policy contract it speaks).
+    actions: Contract,
     track: MarkerTrack,
     last_down_m_s: f64,
 }
 
 impl PidController {
-    /// A controller for a camera of `camera`, steps of `dt_s`, actions scaled by
-    /// `action_scale_m_s` (N, E, D) into velocities.
-    pub fn new(params: PidParams, camera: Pinhole, action_scale_m_s: [f32; 3], dt_s: f64) -> Self {
+    /// A controller for a camera of `camera`, steps of `dt_s`, its velocities turned into
+    /// actions by the action map of `actions` ([`Contract::action_for_velocity_ned_m_s`]).
+    pub fn new(params: PidParams, camera: Pinhole, actions: Contract, dt_s: f64) -> Self {
         Self {
-            action_scale_m_s,
+            actions,
             track: MarkerTrack::new(
                 TrackParams {
                     target_speed_limit_m_s: params.ugv_speed_limit_m_s,
@@ -151,12 +153,8 @@ impl PidController {
             }
         };
         self.last_down_m_s = down_m_s;
-        let s = self.action_scale_m_s.map(f64::from);
-        [
-            (horizontal.x / s[0]).clamp(-1.0, 1.0) as f32,
-            (horizontal.y / s[1]).clamp(-1.0, 1.0) as f32,
-            (down_m_s / s[2]).clamp(-1.0, 1.0) as f32,
-        ]
+        self.actions
+            .action_for_velocity_ned_m_s([horizontal.x, horizontal.y, down_m_s])
     }
 }
 
@@ -172,8 +170,17 @@ mod tests {
         fov_deg: 120.0,
     };
 
+    /// The linear action map of `scale_m_s`.
+    fn actions(scale_m_s: [f32; 3]) -> Contract {
+        crate::env::EnvParams {
+            action_scale_m_s: scale_m_s,
+            ..Default::default()
+        }
+        .contract(Default::default())
+    }
+
     fn controller() -> PidController {
-        PidController::new(PidParams::default(), CAMERA, [2.0, 2.0, 1.0], 0.1)
+        PidController::new(PidParams::default(), CAMERA, actions([2.0, 2.0, 1.0]), 0.1)
     }
 
     fn vehicle(velocity_north_m_s: f64, range_m: Option<f64>) -> VehicleState {
@@ -244,7 +251,7 @@ mod tests {
                 ugv_speed_limit_m_s,
                 ..PidParams::default()
             };
-            let mut pid = PidController::new(params, CAMERA, [5.0, 5.0, 1.0], 0.1);
+            let mut pid = PidController::new(params, CAMERA, actions([5.0, 5.0, 1.0]), 0.1);
             let car = vehicle(4.0, Some(2.0));
             let mut action = [0.0; 3];
             for _ in 0..100 {
@@ -255,5 +262,39 @@ mod tests {
         let (paper_m_s, car_m_s) = (fly(1.5), fly(5.0));
         assert!(paper_m_s < 2.5, "falls behind: {paper_m_s} m/s");
         assert!((car_m_s - 4.0).abs() < 0.05, "keeps up: {car_m_s} m/s");
+    }
+
+    #[test]
+    fn commands_the_same_velocities_through_a_cubic_action_map() {
+        let linear = actions([5.0, 5.0, 1.0]);
+        let cubic = Contract {
+            action_fine_scale_m_s: [2.0, 2.0, 1.0],
+            ..linear.clone()
+        };
+        let fly = |map: &Contract| {
+            let params = PidParams {
+                ugv_speed_limit_m_s: 5.0,
+                ..PidParams::default()
+            };
+            let mut pid = PidController::new(params, CAMERA, map.clone(), 0.1);
+            let car = vehicle(3.0, Some(2.0));
+            (0..40)
+                .map(|i| {
+                    let x = 100.0 + i as f32 * 2.0;
+                    map.velocity_ned_m_s(pid.act(&LvsOutput::found_at([x, 90.0]), &car))
+                })
+                .collect::<Vec<_>>()
+        };
+        let (through_linear, through_cubic) = (fly(&linear), fly(&cubic));
+        for (l, c) in through_linear.iter().zip(&through_cubic) {
+            assert!(
+                l.iter().zip(c).all(|(l, c)| (l - c).abs() < 1e-4),
+                "{l:?} {c:?}"
+            );
+        }
+        assert!(
+            through_cubic.iter().any(|v| v[0] > 2.0),
+            "faster than 2 m/s"
+        );
     }
 }

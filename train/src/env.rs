@@ -149,6 +149,12 @@ pub struct EnvParams {
     /// Velocity of a full-scale action (+-1) per axis (N, E, D), m/s (default [2, 2, 1]: within
     /// PX4's MPC_XY_VEL_MAX of 12 and MPC_Z_VEL_MAX_DN of 1.5; the UGV's top speed is 1 m/s).
     pub action_scale_m_s: [f32; 3],
+    /// Velocity per unit action near zero per axis (N, E, D), m/s (default none: the linear
+    /// map, `action_scale_m_s` per unit). Each in (0, `action_scale_m_s`]; below it the map
+    /// is `policy::Contract::velocity_ned_m_s`'s cubic: e.g. `[2, 2, 1]` with a scale of
+    /// `[5, 5, 1]` commands as finely as the 2 m/s map near hover and 5 m/s at full.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub action_fine_scale_m_s: Option<[f32; 3]>,
     /// Take-off altitude above home, m (default 3.5, paper section 4.1). The UGV starts when
     /// the UAV reaches it: it replaces the spec's `ugv_start_altitude_m`.
     pub takeoff_altitude_m: f64,
@@ -190,6 +196,7 @@ impl Default for EnvParams {
             camera: CameraParams::default(),
             layout: ObservationLayout::Lvs9,
             action_scale_m_s: [2.0, 2.0, 1.0],
+            action_fine_scale_m_s: None,
             takeoff_altitude_m: 3.5,
             max_episode_s: 30.0,
             reward: RewardParams::default(),
@@ -237,6 +244,12 @@ pub enum EnvError {
         value: f32,
         limit: f64,
         param: &'static str,
+    },
+    #[error("action fine scale {axis} = {value} m/s is not in (0, {scale}] (its action scale)")]
+    ActionFineScale {
+        axis: &'static str,
+        value: f32,
+        scale: f32,
     },
     #[error("take-off altitude {0} m is not in (0.5, 15) m (above the plate, below the ceiling)")]
     TakeoffAltitude(f64),
@@ -286,6 +299,16 @@ impl EnvParams {
                 });
             }
         }
+        for ((axis, _, _), (&value, &scale)) in limits.iter().zip(
+            self.action_fine_scale_m_s
+                .iter()
+                .flatten()
+                .zip(&self.action_scale_m_s),
+        ) {
+            if !(value.is_finite() && value > 0.0 && value <= scale) {
+                return Err(EnvError::ActionFineScale { axis, value, scale });
+            }
+        }
         let alt = self.takeoff_altitude_m;
         if !(alt > 0.5 && alt < 15.0) {
             return Err(EnvError::TakeoffAltitude(alt));
@@ -316,6 +339,7 @@ impl EnvParams {
         Contract {
             layout: self.layout,
             action_scale_m_s: self.action_scale_m_s,
+            action_fine_scale_m_s: self.action_fine_scale_m_s.unwrap_or(self.action_scale_m_s),
             control_rate_hz: self.control_rate_hz,
             camera_width_px: self.camera.width_px,
             camera_height_px: self.camera.height_px,
@@ -347,6 +371,8 @@ impl EnvParams {
             },
             layout: contract.layout,
             action_scale_m_s: contract.action_scale_m_s,
+            action_fine_scale_m_s: (contract.action_fine_scale_m_s != contract.action_scale_m_s)
+                .then_some(contract.action_fine_scale_m_s),
             ..EnvParams::default()
         };
         params.validate()?;
@@ -824,6 +850,20 @@ mod tests {
             EnvParams::from_contract(&contract).expect("meets it"),
             params
         );
+        let car = EnvParams {
+            action_scale_m_s: [5.0, 5.0, 1.0],
+            action_fine_scale_m_s: Some([2.0, 2.0, 1.0]),
+            ..params.clone()
+        };
+        let car_contract = car.contract(BTreeMap::new());
+        assert_eq!(
+            car_contract.velocity_ned_m_s([1.0, 0.5, 1.0]),
+            [5.0, 1.375, 1.0]
+        );
+        assert_eq!(
+            EnvParams::from_contract(&car_contract).expect("meets it"),
+            car
+        );
         let other_marker = Contract {
             marker_side_m: 0.3,
             ..contract.clone()
@@ -1104,6 +1144,14 @@ mod tests {
             },
             EnvParams {
                 action_scale_m_s: [f32::NAN, 2.0, 1.0],
+                ..EnvParams::default()
+            },
+            EnvParams {
+                action_fine_scale_m_s: Some([2.0, 3.0, 1.0]),
+                ..EnvParams::default()
+            },
+            EnvParams {
+                action_fine_scale_m_s: Some([2.0, 2.0, 0.0]),
                 ..EnvParams::default()
             },
             EnvParams {

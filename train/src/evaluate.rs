@@ -44,12 +44,12 @@ pub trait Pilot {
 pub struct PidPilot(pub PidController);
 
 impl PidPilot {
-    /// The baseline for `env`'s camera, control rate and action scale.
+    /// The baseline for `env`'s camera, control rate and action map.
     pub fn new(params: PidParams, env: &EnvParams) -> Self {
         Self(PidController::new(
             params,
             env.camera.pinhole(),
-            env.action_scale_m_s,
+            env.contract(Default::default()),
             env.control_dt_s(),
         ))
     }
