@@ -1179,7 +1179,15 @@ mod tests {
         };
         let text = toml::to_string(&params).expect("serialises");
         assert!(text.contains("layout = \"lvs9_alt_vel\""), "{text}");
+        assert!(!text.contains("action_fine_scale_m_s"), "linear: {text}");
         assert_eq!(toml::from_str::<EnvParams>(&text).expect("parses"), params);
+        let cubic = EnvParams {
+            action_scale_m_s: [5.0, 5.0, 1.0],
+            action_fine_scale_m_s: Some([2.0, 2.0, 1.0]),
+            ..params
+        };
+        let text = toml::to_string(&cubic).expect("serialises");
+        assert_eq!(toml::from_str::<EnvParams>(&text).expect("parses"), cubic);
         let unknown = toml::from_str::<EnvParams>("layout = \"lvs10\"");
         assert!(unknown.is_err());
     }
