@@ -885,6 +885,35 @@ mod tests {
     }
 
     #[test]
+    fn a_fine_action_scale_flies_half_a_command_slower_and_a_full_one_at_the_full_scale() {
+        // Hovering at 3.5 m, each action held for 4 s: the velocity PX4 settles at.
+        let settled_north_m_s = |fine: Option<[f32; 3]>, action_north: f32| {
+            let mut env = LandingEnv::new(EnvParams {
+                action_scale_m_s: [5.0, 5.0, 1.0],
+                action_fine_scale_m_s: fine,
+                max_episode_s: 10.0,
+                ..EnvParams::default()
+            })
+            .expect("valid");
+            env.reset(&spec("a", 1), 1);
+            for _ in 0..40 {
+                env.step([action_north, 0.0, 0.0]);
+            }
+            env.world().uav().velocity_ned_m_s.x
+        };
+        let cubic = Some([2.0, 2.0, 1.0]);
+        let (linear_half, cubic_half) =
+            (settled_north_m_s(None, 0.5), settled_north_m_s(cubic, 0.5));
+        assert!((linear_half - 2.5).abs() < 0.1, "{linear_half}");
+        assert!(
+            (cubic_half - 1.375).abs() < 0.1,
+            "2 * 0.5 + 3 * 0.125: {cubic_half}"
+        );
+        let cubic_full = settled_north_m_s(cubic, 1.0);
+        assert!((cubic_full - 5.0).abs() < 0.15, "{cubic_full}");
+    }
+
+    #[test]
     fn descending_straight_down_lands_beside_the_ugv_and_fails() {
         let mut env = env(ObservationLayout::Lvs9);
         env.reset(&spec("a", 2), 2);
