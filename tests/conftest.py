@@ -60,6 +60,23 @@ def scenario_toml(name, **fields):
     return "".join(f'{key} = {value(v)}\n' for key, v in {"name": f'"{name}"', **SCENARIO_A, **fields}.items())
 
 
+def with_metadata(src, dst, **entries):
+    """A copy of policy file `src` at `dst` with these `metadata_props` set (dots as `__`)."""
+    import onnx  # only the tests that edit policy files need it
+
+    model = onnx.load(str(src))
+    props = {p.key: p for p in model.metadata_props}
+    for key, value in entries.items():
+        key = key.replace("__", ".")
+        if key in props:
+            props[key].value = value
+        else:
+            entry = model.metadata_props.add()
+            entry.key, entry.value = key, value
+    onnx.save(model, str(dst))
+    return dst
+
+
 def wall(sim_s, speed=SPEED):
     """Wall seconds for `sim_s` simulated seconds at `speed`, with slack for a loaded machine."""
     return sim_s / speed * 1.5 + 1.0

@@ -22,7 +22,7 @@ import pytest
 from onnx import numpy_helper
 from pymavlink import mavutil
 
-from conftest import COMPANION_BIN, HOLD, LAND, OFFBOARD, REAL_TIME, ROOT, RTL, M, wall
+from conftest import COMPANION_BIN, HOLD, LAND, OFFBOARD, REAL_TIME, ROOT, RTL, M, wall, with_metadata
 from test_policy import assert_one_error_line, export_random
 
 LANDING_POLICY = os.environ.get("LANDING_POLICY", str(ROOT / "models" / "land-acl-td3.onnx"))
@@ -270,12 +270,7 @@ def test_a_bad_policy_is_refused_before_arming(start_sitl, start_companion, gcs_
         fragment = "not an ONNX model"
     else:
         # A 9-input network that declares the 13-value layout.
-        model = onnx.load(str(random_policy))
-        for p in model.metadata_props:
-            if p.key == "landing.layout":
-                p.value = "lvs9_alt_vel"
-        bad = tmp_path / "wrong_shape.onnx"
-        onnx.save(model, str(bad))
+        bad = with_metadata(random_policy, tmp_path / "wrong_shape.onnx", landing__layout="lvs9_alt_vel")
         fragment = "13"
     sitl_tlog = tmp_path / "sitl.tlog"
     s = start_sitl("--log", str(sitl_tlog), connect=False)

@@ -13,7 +13,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper
 
-from conftest import COMPANION_BIN, ROOT
+from conftest import COMPANION_BIN, ROOT, with_metadata
 
 EXPORT_RANDOM_BIN = os.environ.get(
     "EXPORT_RANDOM_BIN", str(ROOT / "target" / "debug" / "examples" / "export_random"))
@@ -75,6 +75,24 @@ def test_exported_file_passes_the_checker_and_matches_onnxruntime(tmp_path, layo
         assert np.max(np.abs(action - want)) <= 1e-5, (action, want)
         velocity = np.array(last["velocity_ned_m_s"], np.float32)
         assert np.max(np.abs(velocity - np.clip(action, -1, 1) * scale)) <= 1e-6
+
+
+def test_a_fine_action_scale_bends_the_companions_velocity_to_the_cubic(tmp_path):
+    car = with_metadata(export_random(tmp_path / "random.onnx", seed=5), tmp_path / "car.onnx",
+                        landing__action_scale_m_s="5,5,1", landing__action_fine_scale_m_s="2,2,1")
+    rng = np.random.default_rng(5)
+    for obs in rng.uniform(-1.0, 3.0, size=(4, 9)):
+        result = check(car, obs)
+        assert result.returncode == 0, result.stderr
+        assert "action scale: 5,5,1 m/s at a full command, 2,2,1 m/s per unit near zero" in result.stdout
+        last = json.loads(result.stdout.strip().splitlines()[-1])
+        a = np.clip(np.array(last["action"], np.float64), -1, 1)
+        fine, full = np.array([2.0, 2.0, 1.0]), np.array([5.0, 5.0, 1.0])
+        want = fine * a + (full - fine) * a**3
+        assert np.max(np.abs(np.array(last["velocity_ned_m_s"]) - want)) <= 1e-5, (a, last)
+    finer_than_full = with_metadata(car, tmp_path / "bad.onnx", landing__action_fine_scale_m_s="6,2,1")
+    assert_one_error_line(check(finer_than_full), "landing.action_fine_scale_m_s",
+                          "no fine scale may exceed its action scale")
 
 
 def test_check_refuses_a_file_that_is_not_onnx(tmp_path):
