@@ -612,7 +612,15 @@ mod tests {
             names.push(path.file_name().unwrap().to_string_lossy().into_owned());
         }
         names.sort();
-        assert_eq!(names, ["frontier-suite.toml", "frontier-wide.toml"]);
+        assert_eq!(
+            names,
+            [
+                "frontier-car.toml",
+                "frontier-speed.toml",
+                "frontier-suite.toml",
+                "frontier-wide.toml"
+            ]
+        );
     }
 
     #[test]
