@@ -68,6 +68,12 @@ pub struct Schedule {
     /// policy's (paper: none given; 0).
     #[arg(long, default_value_t = 0)]
     pub random_steps: usize,
+    /// No update until the replay buffer holds this many transitions (SB3's
+    /// `learning_starts`; paper: none given, 0). For a run that starts from a checkpoint
+    /// (`--init`) with `--random-steps 0`: its first updates would otherwise draw their
+    /// batches from the first few transitions alone.
+    #[arg(long, default_value_t = 0)]
+    pub learning_starts: usize,
     /// Asymmetric actor-critic (Pinto et al. 2018): the replay buffer also stores the
     /// simulator's true relative state (`LandingEnv::privileged`) and the critics see it beside
     /// the observation; the actor, and so the exported policy, sees the observation only
@@ -105,6 +111,7 @@ impl Default for Schedule {
             updates_per_step: 0.0,
             updates_during_episode: false,
             random_steps: 0,
+            learning_starts: 0,
             privileged_critic: false,
             normalize_observations: false,
             envs: 1,

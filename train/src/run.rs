@@ -863,7 +863,9 @@ impl Trial {
         if !schedule.updates_during_episode {
             return Ok(self.envs.step(actions));
         }
-        self.updates_owed += schedule.updates_per_step * training_steps as f64;
+        if self.replay.len() >= schedule.learning_starts {
+            self.updates_owed += schedule.updates_per_step * training_steps as f64;
+        }
         let updates = self.updates_owed.floor();
         self.updates_owed -= updates;
         let batch_size = schedule.batch_size;
@@ -928,7 +930,11 @@ impl Trial {
             }
             return Ok(records);
         }
-        let updates = self.config.schedule.updates_after_episode(slot.steps);
+        let updates = if self.replay.len() >= self.config.schedule.learning_starts {
+            self.config.schedule.updates_after_episode(slot.steps)
+        } else {
+            0
+        };
         let losses = self.learner.train(
             &self.replay,
             cloning(&self.demos, self.config.demos.bc_alpha),

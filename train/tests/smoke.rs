@@ -244,6 +244,34 @@ fn updates_in_flight_move_the_actor_within_an_episode_and_repeat_bit_for_bit() {
 }
 
 #[test]
+fn no_update_runs_before_the_replay_holds_learning_starts_transitions() {
+    let mut config = tiny_of("scratch", Algo::Td3, Curriculum::None);
+    config.schedule.random_steps = 0;
+    config.schedule.batch_size = 8;
+    config.schedule.updates_during_episode = true;
+    let updated = run(&config);
+    // Two 2 s episodes hold 40 transitions at most: none of them trains.
+    config.schedule.learning_starts = 1_000;
+    let waiting = run(&config);
+    assert!(updated.iter().all(|r| r.critic_loss.is_finite()));
+    assert!(
+        waiting.iter().all(|r| r.critic_loss.is_nan()),
+        "{waiting:?}"
+    );
+    config.schedule.updates_during_episode = false;
+    let at_the_end = run(&config);
+    assert!(at_the_end.iter().all(|r| r.critic_loss.is_nan()));
+    // The untrained actor flies both episodes, in flight or not.
+    let flights = |r: &[EpisodeRecord]| {
+        r.iter()
+            .map(|e| (e.episode_return, e.steps))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(flights(&waiting), flights(&at_the_end));
+    assert_ne!(flights(&waiting), flights(&updated));
+}
+
+#[test]
 fn a_reward_scale_changes_what_the_critics_learn_but_not_the_logged_returns() {
     let mut config = tiny_of("scratch", Algo::Td3, Curriculum::None);
     config.schedule.random_steps = 1_000; // both episodes fly the same warm-up actions
