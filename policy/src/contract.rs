@@ -40,7 +40,7 @@ pub struct Contract {
     /// Velocity per unit action near zero, m/s, for (north, east, down)
     /// (`landing.action_fine_scale_m_s`; a file without the key: `action_scale_m_s`, the
     /// linear map). Each in (0, `action_scale_m_s`]; below it, the map is the cubic of
-    /// [`Contract::velocity_ned_m_s`]: fine commands near hover, the full scale at +-1.
+    /// [`ActionMap::velocity_ned_m_s`]: fine commands near hover, the full scale at +-1.
     pub action_fine_scale_m_s: [f32; 3],
     /// Actions per second the policy was trained at (`landing.control_rate_hz`).
     pub control_rate_hz: f64,
@@ -207,15 +207,47 @@ impl Contract {
         }
     }
 
+    /// How this policy's actions become velocities.
+    pub fn action_map(&self) -> ActionMap {
+        ActionMap {
+            scale_m_s: self.action_scale_m_s,
+            fine_scale_m_s: self.action_fine_scale_m_s,
+        }
+    }
+
+    /// The velocity command for an action ([`ActionMap::velocity_ned_m_s`] of
+    /// [`Contract::action_map`]). A NaN component stays NaN: check [`Policy::act`]'s result.
+    pub fn velocity_ned_m_s(&self, action: [f32; 3]) -> [f32; 3] {
+        self.action_map().velocity_ned_m_s(action)
+    }
+}
+
+/// How an action in [-1, 1]^3 becomes a local-NED velocity, per axis (north, east, down): the
+/// contract's `action_scale_m_s` (a full command) and `action_fine_scale_m_s` (per unit near
+/// zero; equal to the scale, the map is linear).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActionMap {
+    pub scale_m_s: [f32; 3],
+    pub fine_scale_m_s: [f32; 3],
+}
+
+impl ActionMap {
+    /// The linear map: `scale_m_s` per unit action.
+    pub fn linear(scale_m_s: [f32; 3]) -> Self {
+        Self {
+            scale_m_s,
+            fine_scale_m_s: scale_m_s,
+        }
+    }
+
     /// The velocity command for an action: each component clamped to [-1, 1] (the tanh range)
-    /// and mapped to `f a + (s - f) a^3` m/s, with `s` of `action_scale_m_s` and `f` of
-    /// `action_fine_scale_m_s` (with `f = s`, the linear `s a`). The action's components are
-    /// (north, east, down) in local NED, so the result is a local-NED velocity in m/s (down
-    /// positive), ready for SET_POSITION_TARGET_LOCAL_NED. A NaN component stays NaN: check
-    /// [`Policy::act`]'s result.
+    /// and mapped to `f a + (s - f) a^3` m/s, with `s` of `scale_m_s` and `f` of
+    /// `fine_scale_m_s` (with `f = s`, the linear `s a`). The action's components are (north,
+    /// east, down) in local NED, so the result is a local-NED velocity in m/s (down positive),
+    /// ready for SET_POSITION_TARGET_LOCAL_NED. A NaN component stays NaN.
     pub fn velocity_ned_m_s(&self, action: [f32; 3]) -> [f32; 3] {
         std::array::from_fn(|i| {
-            let (s, f) = (self.action_scale_m_s[i], self.action_fine_scale_m_s[i]);
+            let (s, f) = (self.scale_m_s[i], self.fine_scale_m_s[i]);
             let a = action[i].clamp(-1.0, 1.0);
             if f == s {
                 a * s
@@ -225,13 +257,13 @@ impl Contract {
         })
     }
 
-    /// The action whose [`Contract::velocity_ned_m_s`] is `velocity_ned_m_s`, each component
+    /// The action whose [`ActionMap::velocity_ned_m_s`] is `velocity_ned_m_s`, each component
     /// clamped to [-1, 1]: how a controller that computes velocities (the PID baseline) speaks
-    /// this contract.
+    /// a policy's contract.
     pub fn action_for_velocity_ned_m_s(&self, velocity_ned_m_s: [f64; 3]) -> [f32; 3] {
         std::array::from_fn(|i| {
-            let s = f64::from(self.action_scale_m_s[i]);
-            let f = f64::from(self.action_fine_scale_m_s[i]);
+            let s = f64::from(self.scale_m_s[i]);
+            let f = f64::from(self.fine_scale_m_s[i]);
             let v = velocity_ned_m_s[i];
             let a = if f == s {
                 v / s
@@ -389,7 +421,7 @@ mod tests {
         assert_eq!(c.velocity_ned_m_s([0.5, -0.25, 1.0]), [1.0, -0.5, 1.0]);
         assert_eq!(c.velocity_ned_m_s([3.0, -7.0, -1.5]), [2.0, -2.0, -1.0]);
         assert_eq!(
-            c.action_for_velocity_ned_m_s([1.0, -0.5, 3.0]),
+            c.action_map().action_for_velocity_ned_m_s([1.0, -0.5, 3.0]),
             [0.5, -0.25, 1.0]
         );
     }
@@ -408,11 +440,11 @@ mod tests {
         assert!((n - 0.02).abs() < 1e-5, "{n}: 2 m/s per unit near zero");
         for a in [-1.0, -0.73, -0.2, -1e-3, 0.0, 0.05, 0.4, 0.99] {
             let v = c.velocity_ned_m_s([a, a, a]).map(f64::from);
-            let back = c.action_for_velocity_ned_m_s(v);
+            let back = c.action_map().action_for_velocity_ned_m_s(v);
             assert!(back.iter().all(|b| (b - a).abs() < 1e-5), "{a}: {back:?}");
         }
         assert_eq!(
-            c.action_for_velocity_ned_m_s([9.0, -9.0, 0.0]),
+            c.action_map().action_for_velocity_ned_m_s([9.0, -9.0, 0.0]),
             [1.0, -1.0, 0.0]
         );
     }

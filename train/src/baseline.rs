@@ -19,7 +19,7 @@
 use lvs::track::{MarkerTrack, Pinhole, TrackParams, VehicleState};
 use lvs::LvsOutput;
 use nalgebra::Vector2;
-use policy::Contract;
+use policy::ActionMap;
 use serde::{Deserialize, Serialize};
 
 /// The gains and limits, with the values the baseline was tuned to (`evaluate --controller
@@ -88,15 +88,15 @@ impl PidParams {
 pub struct PidController {
     params: PidParams,
     /// How its velocities become actions (the action map of the policy contract it speaks).
-    actions: Contract,
+    actions: ActionMap,
     track: MarkerTrack,
     last_down_m_s: f64,
 }
 
 impl PidController {
     /// A controller for a camera of `camera`, steps of `dt_s`, its velocities turned into
-    /// actions by the action map of `actions` ([`Contract::action_for_velocity_ned_m_s`]).
-    pub fn new(params: PidParams, camera: Pinhole, actions: Contract, dt_s: f64) -> Self {
+    /// actions by `actions` ([`ActionMap::action_for_velocity_ned_m_s`]).
+    pub fn new(params: PidParams, camera: Pinhole, actions: ActionMap, dt_s: f64) -> Self {
         Self {
             actions,
             track: MarkerTrack::new(
@@ -170,17 +170,13 @@ mod tests {
         fov_deg: 120.0,
     };
 
-    /// The linear action map of `scale_m_s`.
-    fn actions(scale_m_s: [f32; 3]) -> Contract {
-        crate::env::EnvParams {
-            action_scale_m_s: scale_m_s,
-            ..Default::default()
-        }
-        .contract(Default::default())
-    }
-
     fn controller() -> PidController {
-        PidController::new(PidParams::default(), CAMERA, actions([2.0, 2.0, 1.0]), 0.1)
+        PidController::new(
+            PidParams::default(),
+            CAMERA,
+            ActionMap::linear([2.0, 2.0, 1.0]),
+            0.1,
+        )
     }
 
     fn vehicle(velocity_north_m_s: f64, range_m: Option<f64>) -> VehicleState {
@@ -251,7 +247,8 @@ mod tests {
                 ugv_speed_limit_m_s,
                 ..PidParams::default()
             };
-            let mut pid = PidController::new(params, CAMERA, actions([5.0, 5.0, 1.0]), 0.1);
+            let mut pid =
+                PidController::new(params, CAMERA, ActionMap::linear([5.0, 5.0, 1.0]), 0.1);
             let car = vehicle(4.0, Some(2.0));
             let mut action = [0.0; 3];
             for _ in 0..100 {
@@ -266,17 +263,17 @@ mod tests {
 
     #[test]
     fn commands_the_same_velocities_through_a_cubic_action_map() {
-        let linear = actions([5.0, 5.0, 1.0]);
-        let cubic = Contract {
-            action_fine_scale_m_s: [2.0, 2.0, 1.0],
-            ..linear.clone()
+        let linear = ActionMap::linear([5.0, 5.0, 1.0]);
+        let cubic = ActionMap {
+            fine_scale_m_s: [2.0, 2.0, 1.0],
+            ..linear
         };
-        let fly = |map: &Contract| {
+        let fly = |map: &ActionMap| {
             let params = PidParams {
                 ugv_speed_limit_m_s: 5.0,
                 ..PidParams::default()
             };
-            let mut pid = PidController::new(params, CAMERA, map.clone(), 0.1);
+            let mut pid = PidController::new(params, CAMERA, *map, 0.1);
             let car = vehicle(3.0, Some(2.0));
             (0..40)
                 .map(|i| {

@@ -24,7 +24,7 @@ use lvs::state::{StateParams, STATE_LEN};
 use lvs::track::VehicleState;
 use lvs::{DetectorParams, LandingVisionSystem, LvsOutput, MarkerTemplate};
 use nalgebra::Vector3;
-use policy::Contract;
+use policy::{ActionMap, Contract};
 use serde::{Deserialize, Serialize};
 use sitl::autopilot::{Autopilot, VehicleView};
 use sitl::camera::{Camera, CameraError, CameraParams, Scene};
@@ -334,6 +334,14 @@ impl EnvParams {
         }
     }
 
+    /// How this env's actions become velocities (`action_scale_m_s`, `action_fine_scale_m_s`).
+    pub fn action_map(&self) -> ActionMap {
+        ActionMap {
+            scale_m_s: self.action_scale_m_s,
+            fine_scale_m_s: self.action_fine_scale_m_s.unwrap_or(self.action_scale_m_s),
+        }
+    }
+
     /// The policy contract of a policy trained in this env, with `provenance` (algo, seed, ...).
     pub fn contract(&self, provenance: BTreeMap<String, String>) -> Contract {
         Contract {
@@ -401,8 +409,8 @@ pub struct Step {
 #[derive(Clone)]
 pub struct LandingEnv {
     params: EnvParams,
-    /// The contract of a policy trained here (no provenance): the action scaling.
-    contract: Contract,
+    /// How its actions become velocities.
+    actions: ActionMap,
     world_params: WorldParams,
     px4: Params,
     camera: Camera,
@@ -478,7 +486,7 @@ impl LandingEnv {
             obs: Vec::with_capacity(params.layout.n_values()),
             last_action: [0.0; 3],
             end: None,
-            contract: params.contract(BTreeMap::new()),
+            actions: params.action_map(),
             params,
         };
         env.reset(&spec, 0);
@@ -634,7 +642,7 @@ impl LandingEnv {
                 end: self.end,
             };
         }
-        let v = self.contract.velocity_ned_m_s(action);
+        let v = self.actions.velocity_ned_m_s(action);
         let setpoint = TrajectorySetpoint::velocity(
             Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])),
             f64::NAN,

@@ -49,7 +49,7 @@ impl PidPilot {
         Self(PidController::new(
             params,
             env.camera.pinhole(),
-            env.contract(Default::default()),
+            env.action_map(),
             env.control_dt_s(),
         ))
     }
