@@ -123,6 +123,11 @@ impl Default for Schedule {
 }
 
 impl Schedule {
+    /// Whether a replay buffer of `replay_len` transitions is trained on (`learning_starts`).
+    pub fn learns_from(&self, replay_len: usize) -> bool {
+        replay_len >= self.learning_starts
+    }
+
     /// Gradient updates to run after an episode of `episode_steps` steps.
     pub fn updates_after_episode(&self, episode_steps: usize) -> usize {
         let per_step = if self.updates_during_episode {

@@ -863,7 +863,7 @@ impl Trial {
         if !schedule.updates_during_episode {
             return Ok(self.envs.step(actions));
         }
-        if self.replay.len() >= schedule.learning_starts {
+        if schedule.learns_from(self.replay.len()) {
             self.updates_owed += schedule.updates_per_step * training_steps as f64;
         }
         let updates = self.updates_owed.floor();
@@ -930,7 +930,7 @@ impl Trial {
             }
             return Ok(records);
         }
-        let updates = if self.replay.len() >= self.config.schedule.learning_starts {
+        let updates = if self.config.schedule.learns_from(self.replay.len()) {
             self.config.schedule.updates_after_episode(slot.steps)
         } else {
             0
