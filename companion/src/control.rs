@@ -96,10 +96,10 @@ impl ControlStep {
         let lvs = self.lvs.process(frame);
         self.observer.observe(&lvs, vehicle, &mut self.observation);
         let action = self.policy.act(&self.observation);
-        let velocity_ned_m_s = action
-            .as_ref()
-            .ok()
-            .map(|a| self.policy.contract().velocity_ned_m_s(*a));
+        let velocity_ned_m_s = action.as_ref().ok().map(|a| {
+            let estimate = vehicle.velocity_ned_m_s.map(|v| v as f32);
+            self.policy.contract().velocity_ned_m_s(*a, estimate.into())
+        });
         Step {
             lvs,
             action,

@@ -104,6 +104,12 @@ fn check(path: &Path, obs: Option<String>, runs: u32) -> anyhow::Result<bool> {
             s[0], s[1], s[2], f[0], f[1], f[2]
         );
     }
+    if c.action_relative_to_velocity {
+        println!(
+            "action relative to velocity: north and east added to PX4's velocity estimate, \
+             each sum clamped to +-scale"
+        );
+    }
     println!("control rate: {} Hz", c.control_rate_hz);
     println!(
         "camera: {}x{} px, {} deg horizontal field of view",
@@ -116,6 +122,22 @@ fn check(path: &Path, obs: Option<String>, runs: u32) -> anyhow::Result<bool> {
     for (k, v) in &c.provenance {
         println!("provenance.{k}: {v}");
     }
+    // The velocity estimate a relative policy's command adds to: the observation's own.
+    let estimate = obs.as_deref().map(|o| {
+        let field = |name: &str| {
+            c.layout
+                .fields()
+                .iter()
+                .position(|f| *f == name)
+                .map_or(0.0, |i| o[i])
+        };
+        [
+            "velocity_north_m_s",
+            "velocity_east_m_s",
+            "velocity_down_m_s",
+        ]
+        .map(field)
+    });
     let action = obs.as_deref().map(|o| policy.act(o)).transpose()?;
     let probe = obs.unwrap_or_else(|| vec![0.5; n]);
     let mut times_us = Vec::with_capacity(runs as usize);
@@ -132,11 +154,14 @@ fn check(path: &Path, obs: Option<String>, runs: u32) -> anyhow::Result<bool> {
         quantile(0.99),
         quantile(1.0)
     );
-    if let Some(action) = action {
-        let line = serde_json::json!({
+    if let (Some(action), Some(estimate)) = (action, estimate) {
+        let mut line = serde_json::json!({
             "action": action,
-            "velocity_ned_m_s": c.velocity_ned_m_s(action),
+            "velocity_ned_m_s": c.velocity_ned_m_s(action, estimate),
         });
+        if c.action_relative_to_velocity {
+            line["velocity_estimate_ned_m_s"] = serde_json::json!(estimate);
+        }
         println!("{line}");
     }
     Ok(true)

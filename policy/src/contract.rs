@@ -13,6 +13,7 @@ pub mod keys {
     pub const LAYOUT: &str = "landing.layout";
     pub const ACTION_SCALE_M_S: &str = "landing.action_scale_m_s";
     pub const ACTION_FINE_SCALE_M_S: &str = "landing.action_fine_scale_m_s";
+    pub const ACTION_RELATIVE_TO_VELOCITY: &str = "landing.action_relative_to_velocity";
     pub const ACTION_FRAME: &str = "landing.action_frame";
     pub const CONTROL_RATE_HZ: &str = "landing.control_rate_hz";
     pub const CAMERA_WIDTH_PX: &str = "landing.camera_width_px";
@@ -42,6 +43,11 @@ pub struct Contract {
     /// linear map). Each in (0, `action_scale_m_s`]; below it, the map is the cubic of
     /// [`ActionMap::velocity_ned_m_s`]: fine commands near hover, the full scale at +-1.
     pub action_fine_scale_m_s: [f32; 3],
+    /// Whether the action's north and east velocities are added to PX4's horizontal velocity
+    /// estimate (`landing.action_relative_to_velocity`, "true" or "false"; a file without the
+    /// key: false): [`ActionMap::velocity_ned_m_s`]. A policy of such a file commands a change
+    /// of velocity, like an acceleration, and the same action centres a car at any speed.
+    pub action_relative_to_velocity: bool,
     /// Actions per second the policy was trained at (`landing.control_rate_hz`).
     pub control_rate_hz: f64,
     /// Camera image width the LVS state was computed from, pixels (`landing.camera_width_px`).
@@ -83,6 +89,15 @@ impl Contract {
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))
         .collect::<Vec<_>>();
+        if self.action_relative_to_velocity {
+            out.insert(
+                2,
+                (
+                    keys::ACTION_RELATIVE_TO_VELOCITY.to_string(),
+                    "true".to_string(),
+                ),
+            );
+        }
         if f != s {
             out.insert(
                 2,
@@ -142,6 +157,10 @@ impl Contract {
                 fine
             }
         };
+        let action_relative_to_velocity = match get(keys::ACTION_RELATIVE_TO_VELOCITY) {
+            Err(_) => false,
+            Ok(text) => parse(keys::ACTION_RELATIVE_TO_VELOCITY, text)?,
+        };
         let positive = |key: &str| -> Result<f64, PolicyError> {
             let v: f64 = parse(key, get(key)?)?;
             if v.is_finite() && v > 0.0 {
@@ -187,6 +206,7 @@ impl Contract {
             layout,
             action_scale_m_s,
             action_fine_scale_m_s,
+            action_relative_to_velocity,
             control_rate_hz: positive(keys::CONTROL_RATE_HZ)?,
             camera_width_px: pixels(keys::CAMERA_WIDTH_PX)?,
             camera_height_px: pixels(keys::CAMERA_HEIGHT_PX)?,
@@ -212,40 +232,47 @@ impl Contract {
         ActionMap {
             scale_m_s: self.action_scale_m_s,
             fine_scale_m_s: self.action_fine_scale_m_s,
+            relative_to_velocity: self.action_relative_to_velocity,
         }
     }
 
-    /// The velocity command for an action ([`ActionMap::velocity_ned_m_s`] of
+    /// The velocity command for an action at PX4's velocity estimate
+    /// `velocity_estimate_ned_m_s` ([`ActionMap::velocity_ned_m_s`] of
     /// [`Contract::action_map`]). A NaN component stays NaN: check [`Policy::act`]'s result.
-    pub fn velocity_ned_m_s(&self, action: [f32; 3]) -> [f32; 3] {
-        self.action_map().velocity_ned_m_s(action)
+    pub fn velocity_ned_m_s(
+        &self,
+        action: [f32; 3],
+        velocity_estimate_ned_m_s: [f32; 3],
+    ) -> [f32; 3] {
+        self.action_map()
+            .velocity_ned_m_s(action, velocity_estimate_ned_m_s)
     }
 }
 
 /// How an action in [-1, 1]^3 becomes a local-NED velocity, per axis (north, east, down): the
-/// contract's `action_scale_m_s` (a full command) and `action_fine_scale_m_s` (per unit near
-/// zero; equal to the scale, the map is linear).
+/// contract's `action_scale_m_s` (a full command), `action_fine_scale_m_s` (per unit near
+/// zero; equal to the scale, the map is linear) and `action_relative_to_velocity` (the
+/// horizontal command added to the velocity estimate).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ActionMap {
     pub scale_m_s: [f32; 3],
     pub fine_scale_m_s: [f32; 3],
+    pub relative_to_velocity: bool,
 }
 
 impl ActionMap {
-    /// The linear map: `scale_m_s` per unit action.
+    /// The linear map: `scale_m_s` per unit action, from zero.
     pub fn linear(scale_m_s: [f32; 3]) -> Self {
         Self {
             scale_m_s,
             fine_scale_m_s: scale_m_s,
+            relative_to_velocity: false,
         }
     }
 
-    /// The velocity command for an action: each component clamped to [-1, 1] (the tanh range)
-    /// and mapped to `f a + (s - f) a^3` m/s, with `s` of `scale_m_s` and `f` of
-    /// `fine_scale_m_s` (with `f = s`, the linear `s a`). The action's components are (north,
-    /// east, down) in local NED, so the result is a local-NED velocity in m/s (down positive),
-    /// ready for SET_POSITION_TARGET_LOCAL_NED. A NaN component stays NaN.
-    pub fn velocity_ned_m_s(&self, action: [f32; 3]) -> [f32; 3] {
+    /// Each axis's `f a + (s - f) a^3` m/s (the linear `s a` when `f = s`), `a` clamped to
+    /// [-1, 1].
+    fn scaled_m_s(&self, action: [f32; 3]) -> [f32; 3] {
         std::array::from_fn(|i| {
             let (s, f) = (self.scale_m_s[i], self.fine_scale_m_s[i]);
             let a = action[i].clamp(-1.0, 1.0);
@@ -257,14 +284,45 @@ impl ActionMap {
         })
     }
 
-    /// The action whose [`ActionMap::velocity_ned_m_s`] is `velocity_ned_m_s`, each component
-    /// clamped to [-1, 1]: how a controller that computes velocities (the PID baseline) speaks
-    /// a policy's contract.
-    pub fn action_for_velocity_ned_m_s(&self, velocity_ned_m_s: [f64; 3]) -> [f32; 3] {
+    /// The velocity command for an action when PX4 estimates the vehicle's velocity at
+    /// `velocity_estimate_ned_m_s`: each component clamped to [-1, 1] (the tanh range) and
+    /// mapped to `f a + (s - f) a^3` m/s, with `s` of `scale_m_s` and `f` of `fine_scale_m_s`
+    /// (with `f = s`, the linear `s a`). With `relative_to_velocity`, the north and east
+    /// components are added to the estimate's and the sums clamped to +-`s`; the estimate is
+    /// not read otherwise. The action's components are (north, east, down) in local NED, so
+    /// the result is a local-NED velocity in m/s (down positive), ready for
+    /// SET_POSITION_TARGET_LOCAL_NED. A NaN component stays NaN.
+    pub fn velocity_ned_m_s(
+        &self,
+        action: [f32; 3],
+        velocity_estimate_ned_m_s: [f32; 3],
+    ) -> [f32; 3] {
+        let mut v = self.scaled_m_s(action);
+        if self.relative_to_velocity {
+            for i in 0..2 {
+                let s = self.scale_m_s[i];
+                v[i] = (velocity_estimate_ned_m_s[i] + v[i]).clamp(-s, s);
+            }
+        }
+        v
+    }
+
+    /// The action whose [`ActionMap::velocity_ned_m_s`] at `velocity_estimate_ned_m_s` is
+    /// `velocity_ned_m_s`, each component clamped to [-1, 1]: how a controller that computes
+    /// velocities (the PID baseline) speaks a policy's contract.
+    pub fn action_for_velocity_ned_m_s(
+        &self,
+        velocity_ned_m_s: [f64; 3],
+        velocity_estimate_ned_m_s: [f64; 3],
+    ) -> [f32; 3] {
         std::array::from_fn(|i| {
             let s = f64::from(self.scale_m_s[i]);
             let f = f64::from(self.fine_scale_m_s[i]);
-            let v = velocity_ned_m_s[i];
+            let v = if self.relative_to_velocity && i < 2 {
+                velocity_ned_m_s[i] - velocity_estimate_ned_m_s[i]
+            } else {
+                velocity_ned_m_s[i]
+            };
             let a = if f == s {
                 v / s
             } else {
@@ -315,6 +373,7 @@ mod tests {
             layout: ObservationLayout::Lvs9AltVel,
             action_scale_m_s: [2.0, 2.0, 1.0],
             action_fine_scale_m_s: [2.0, 2.0, 1.0],
+            action_relative_to_velocity: false,
             control_rate_hz: 30.0,
             camera_width_px: 320,
             camera_height_px: 240,
@@ -342,6 +401,7 @@ mod tests {
         let odd = Contract {
             action_scale_m_s: [0.1, 1.0 / 3.0, 2.5e-3],
             action_fine_scale_m_s: [0.05, 1.0 / 3.0, 1e-3],
+            action_relative_to_velocity: true,
             control_rate_hz: 1.0 / 7.0,
             camera_fov_deg: 87.123456789,
             marker_side_m: 0.3,
@@ -380,6 +440,7 @@ mod tests {
             (keys::ACTION_FINE_SCALE_M_S, "2,2"),
             (keys::ACTION_FINE_SCALE_M_S, "2,0,1"),
             (keys::ACTION_FINE_SCALE_M_S, "2,3,1"),
+            (keys::ACTION_RELATIVE_TO_VELOCITY, "yes"),
             (keys::ACTION_FRAME, "body_frd"),
             (keys::CONTROL_RATE_HZ, "fast"),
             (keys::CONTROL_RATE_HZ, "0"),
@@ -418,12 +479,45 @@ mod tests {
     #[test]
     fn velocity_is_the_clamped_action_times_the_scale() {
         let c = contract();
-        assert_eq!(c.velocity_ned_m_s([0.5, -0.25, 1.0]), [1.0, -0.5, 1.0]);
-        assert_eq!(c.velocity_ned_m_s([3.0, -7.0, -1.5]), [2.0, -2.0, -1.0]);
+        // The estimate is not read.
+        let moving = [1.5, -3.0, 0.5];
         assert_eq!(
-            c.action_map().action_for_velocity_ned_m_s([1.0, -0.5, 3.0]),
+            c.velocity_ned_m_s([0.5, -0.25, 1.0], moving),
+            [1.0, -0.5, 1.0]
+        );
+        assert_eq!(
+            c.velocity_ned_m_s([3.0, -7.0, -1.5], moving),
+            [2.0, -2.0, -1.0]
+        );
+        assert_eq!(
+            c.action_map()
+                .action_for_velocity_ned_m_s([1.0, -0.5, 3.0], [9.0; 3]),
             [0.5, -0.25, 1.0]
         );
+    }
+
+    #[test]
+    fn a_relative_map_adds_the_horizontal_command_to_the_velocity_estimate_within_the_scale() {
+        let c = Contract {
+            action_scale_m_s: [5.0, 5.0, 1.0],
+            action_fine_scale_m_s: [5.0, 5.0, 1.0],
+            action_relative_to_velocity: true,
+            ..contract()
+        };
+        let estimate = [3.0, -1.0, 0.4];
+        // North 3 + 2.5, clamped to 5; east -1 - 1.25; down the action's own 0.5.
+        assert_eq!(
+            c.velocity_ned_m_s([0.5, -0.25, 0.5], estimate),
+            [5.0, -2.25, 0.5]
+        );
+        // Holding the estimate is the zero action, at any speed.
+        assert_eq!(c.velocity_ned_m_s([0.0; 3], estimate), [3.0, -1.0, 0.0]);
+        let back = c
+            .action_map()
+            .action_for_velocity_ned_m_s([4.0, -2.25, 0.5], estimate.map(f64::from));
+        assert_eq!(back, [0.2, -0.25, 0.5]);
+        let [n, ..] = c.velocity_ned_m_s([0.0; 3], [f32::NAN, 0.0, 0.0]);
+        assert!(n.is_nan(), "an unknown estimate stays unknown");
     }
 
     #[test]
@@ -433,18 +527,26 @@ mod tests {
             action_fine_scale_m_s: [2.0, 2.0, 1.0],
             ..contract()
         };
+        let still = [0.0; 3];
         // 2 a + 3 a^3 north and east, the linear a down.
-        assert_eq!(c.velocity_ned_m_s([1.0, -1.0, 0.5]), [5.0, -5.0, 0.5]);
-        assert_eq!(c.velocity_ned_m_s([0.5, 0.0, 9.0]), [1.375, 0.0, 1.0]);
-        let [n, ..] = c.velocity_ned_m_s([0.01, 0.0, 0.0]);
+        assert_eq!(
+            c.velocity_ned_m_s([1.0, -1.0, 0.5], still),
+            [5.0, -5.0, 0.5]
+        );
+        assert_eq!(
+            c.velocity_ned_m_s([0.5, 0.0, 9.0], still),
+            [1.375, 0.0, 1.0]
+        );
+        let [n, ..] = c.velocity_ned_m_s([0.01, 0.0, 0.0], still);
         assert!((n - 0.02).abs() < 1e-5, "{n}: 2 m/s per unit near zero");
+        let map = c.action_map();
         for a in [-1.0, -0.73, -0.2, -1e-3, 0.0, 0.05, 0.4, 0.99] {
-            let v = c.velocity_ned_m_s([a, a, a]).map(f64::from);
-            let back = c.action_map().action_for_velocity_ned_m_s(v);
+            let v = c.velocity_ned_m_s([a, a, a], still).map(f64::from);
+            let back = map.action_for_velocity_ned_m_s(v, [0.0; 3]);
             assert!(back.iter().all(|b| (b - a).abs() < 1e-5), "{a}: {back:?}");
         }
         assert_eq!(
-            c.action_map().action_for_velocity_ned_m_s([9.0, -9.0, 0.0]),
+            map.action_for_velocity_ned_m_s([9.0, -9.0, 0.0], [0.0; 3]),
             [1.0, -1.0, 0.0]
         );
     }

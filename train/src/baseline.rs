@@ -153,8 +153,10 @@ impl PidController {
             }
         };
         self.last_down_m_s = down_m_s;
-        self.actions
-            .action_for_velocity_ned_m_s([horizontal.x, horizontal.y, down_m_s])
+        self.actions.action_for_velocity_ned_m_s(
+            [horizontal.x, horizontal.y, down_m_s],
+            vehicle.velocity_ned_m_s.into(),
+        )
     }
 }
 
@@ -262,35 +264,43 @@ mod tests {
     }
 
     #[test]
-    fn commands_the_same_velocities_through_a_cubic_action_map() {
+    fn commands_the_same_velocities_through_a_cubic_or_relative_action_map() {
         let linear = ActionMap::linear([5.0, 5.0, 1.0]);
         let cubic = ActionMap {
             fine_scale_m_s: [2.0, 2.0, 1.0],
             ..linear
         };
+        let relative = ActionMap {
+            relative_to_velocity: true,
+            ..cubic
+        };
+        let car = vehicle(3.0, Some(2.0));
+        let estimate: [f32; 3] = car.velocity_ned_m_s.map(|v| v as f32).into();
         let fly = |map: &ActionMap| {
             let params = PidParams {
                 ugv_speed_limit_m_s: 5.0,
                 ..PidParams::default()
             };
             let mut pid = PidController::new(params, CAMERA, *map, 0.1);
-            let car = vehicle(3.0, Some(2.0));
             (0..40)
                 .map(|i| {
                     let x = 100.0 + i as f32 * 2.0;
-                    map.velocity_ned_m_s(pid.act(&LvsOutput::found_at([x, 90.0]), &car))
+                    let action = pid.act(&LvsOutput::found_at([x, 90.0]), &car);
+                    map.velocity_ned_m_s(action, estimate)
                 })
                 .collect::<Vec<_>>()
         };
-        let (through_linear, through_cubic) = (fly(&linear), fly(&cubic));
-        for (l, c) in through_linear.iter().zip(&through_cubic) {
-            assert!(
-                l.iter().zip(c).all(|(l, c)| (l - c).abs() < 1e-4),
-                "{l:?} {c:?}"
-            );
+        let through_linear = fly(&linear);
+        for other in [fly(&cubic), fly(&relative)] {
+            for (l, c) in through_linear.iter().zip(&other) {
+                assert!(
+                    l.iter().zip(c).all(|(l, c)| (l - c).abs() < 1e-4),
+                    "{l:?} {c:?}"
+                );
+            }
         }
         assert!(
-            through_cubic.iter().any(|v| v[0] > 2.0),
+            through_linear.iter().any(|v| v[0] > 2.0),
             "faster than 2 m/s"
         );
     }

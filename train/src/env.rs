@@ -155,6 +155,12 @@ pub struct EnvParams {
     /// `[5, 5, 1]` commands as finely as the 2 m/s map near hover and 5 m/s at full.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub action_fine_scale_m_s: Option<[f32; 3]>,
+    /// Add the action's north and east velocities to PX4's velocity estimate, the sums clamped
+    /// to +-`action_scale_m_s` (default false: the action is the velocity): the policy commands
+    /// a change of velocity, and what centres the marker over a slow UGV centres it over a
+    /// fast one (`policy::ActionMap::velocity_ned_m_s`).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub action_relative_to_velocity: bool,
     /// Take-off altitude above home, m (default 3.5, paper section 4.1). The UGV starts when
     /// the UAV reaches it: it replaces the spec's `ugv_start_altitude_m`.
     pub takeoff_altitude_m: f64,
@@ -197,6 +203,7 @@ impl Default for EnvParams {
             layout: ObservationLayout::Lvs9,
             action_scale_m_s: [2.0, 2.0, 1.0],
             action_fine_scale_m_s: None,
+            action_relative_to_velocity: false,
             takeoff_altitude_m: 3.5,
             max_episode_s: 30.0,
             reward: RewardParams::default(),
@@ -334,11 +341,13 @@ impl EnvParams {
         }
     }
 
-    /// How this env's actions become velocities (`action_scale_m_s`, `action_fine_scale_m_s`).
+    /// How this env's actions become velocities (`action_scale_m_s`, `action_fine_scale_m_s`,
+    /// `action_relative_to_velocity`).
     pub fn action_map(&self) -> ActionMap {
         ActionMap {
             scale_m_s: self.action_scale_m_s,
             fine_scale_m_s: self.action_fine_scale_m_s.unwrap_or(self.action_scale_m_s),
+            relative_to_velocity: self.action_relative_to_velocity,
         }
     }
 
@@ -348,6 +357,7 @@ impl EnvParams {
             layout: self.layout,
             action_scale_m_s: self.action_scale_m_s,
             action_fine_scale_m_s: self.action_fine_scale_m_s.unwrap_or(self.action_scale_m_s),
+            action_relative_to_velocity: self.action_relative_to_velocity,
             control_rate_hz: self.control_rate_hz,
             camera_width_px: self.camera.width_px,
             camera_height_px: self.camera.height_px,
@@ -381,6 +391,7 @@ impl EnvParams {
             action_scale_m_s: contract.action_scale_m_s,
             action_fine_scale_m_s: (contract.action_fine_scale_m_s != contract.action_scale_m_s)
                 .then_some(contract.action_fine_scale_m_s),
+            action_relative_to_velocity: contract.action_relative_to_velocity,
             ..EnvParams::default()
         };
         params.validate()?;
@@ -642,7 +653,8 @@ impl LandingEnv {
                 end: self.end,
             };
         }
-        let v = self.actions.velocity_ned_m_s(action);
+        let estimate = self.vehicle().velocity_ned_m_s.map(|v| v as f32);
+        let v = self.actions.velocity_ned_m_s(action, estimate.into());
         let setpoint = TrajectorySetpoint::velocity(
             Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])),
             f64::NAN,
@@ -851,7 +863,7 @@ mod tests {
         };
         let contract = params.contract(BTreeMap::from([("algo".into(), "td3".into())]));
         assert_eq!(
-            contract.velocity_ned_m_s([0.5, -3.0, 1.0]),
+            contract.velocity_ned_m_s([0.5, -3.0, 1.0], [0.0; 3]),
             [1.0, -2.0, 1.0]
         );
         assert_eq!(
@@ -865,12 +877,22 @@ mod tests {
         };
         let car_contract = car.contract(BTreeMap::new());
         assert_eq!(
-            car_contract.velocity_ned_m_s([1.0, 0.5, 1.0]),
+            car_contract.velocity_ned_m_s([1.0, 0.5, 1.0], [0.0; 3]),
             [5.0, 1.375, 1.0]
         );
         assert_eq!(
             EnvParams::from_contract(&car_contract).expect("meets it"),
             car
+        );
+        let relative = EnvParams {
+            action_relative_to_velocity: true,
+            ..car
+        };
+        let relative_contract = relative.contract(BTreeMap::new());
+        assert!(relative_contract.action_relative_to_velocity);
+        assert_eq!(
+            EnvParams::from_contract(&relative_contract).expect("meets it"),
+            relative
         );
         let other_marker = Contract {
             marker_side_m: 0.3,
@@ -919,6 +941,42 @@ mod tests {
         );
         let cubic_full = settled_north_m_s(cubic, 1.0);
         assert!((cubic_full - 5.0).abs() < 0.15, "{cubic_full}");
+    }
+
+    #[test]
+    fn a_relative_action_map_accelerates_on_a_small_command_and_holds_speed_on_none() {
+        let mut env = LandingEnv::new(EnvParams {
+            action_scale_m_s: [5.0, 5.0, 1.0],
+            action_fine_scale_m_s: Some([2.0, 2.0, 1.0]),
+            action_relative_to_velocity: true,
+            max_episode_s: 10.0,
+            ..EnvParams::default()
+        })
+        .expect("valid");
+        env.reset(&spec("a", 1), 1);
+        let north_m_s = |env: &LandingEnv| env.world().uav().velocity_ned_m_s.x;
+        // 0.42 m/s more than the estimate on every step, for 3 s: a steady acceleration.
+        let mut push = |steps: usize, env: &mut LandingEnv| {
+            for _ in 0..steps {
+                env.step([0.2, 0.0, 0.0]);
+            }
+            north_m_s(env)
+        };
+        let (at_1_5_s, after_push) = (push(15, &mut env), push(15, &mut env));
+        assert!(
+            at_1_5_s > 0.5 && after_push > at_1_5_s + 0.5,
+            "a 0.42 m/s command keeps accelerating: {at_1_5_s} then {after_push}"
+        );
+        for _ in 0..20 {
+            env.step([0.0; 3]);
+        }
+        let held = north_m_s(&env);
+        assert!((held - after_push).abs() < 0.5, "{after_push} -> {held}");
+        for _ in 0..30 {
+            env.step([1.0, 0.0, 0.0]);
+        }
+        let capped = north_m_s(&env);
+        assert!(capped < 5.1, "the sum is clamped to the scale: {capped}");
     }
 
     #[test]
