@@ -95,26 +95,19 @@ def test_a_fine_action_scale_bends_the_companions_velocity_to_the_cubic(tmp_path
                           "no fine scale may exceed its action scale")
 
 
-def test_a_relative_action_adds_the_companions_horizontal_command_to_the_velocity_estimate(tmp_path):
-    relative = with_metadata(export_random(tmp_path / "random.onnx", "lvs9_alt_vel", seed=6),
-                             tmp_path / "relative.onnx", landing__action_scale_m_s="5,5,1",
-                             landing__action_relative_to_velocity="true")
-    rng = np.random.default_rng(6)
-    for obs in rng.uniform(-1.0, 3.0, size=(4, 13)):
-        result = check(relative, obs)
-        assert result.returncode == 0, result.stderr
-        assert "action relative to velocity: north and east added to PX4's velocity estimate" in result.stdout
-        last = json.loads(result.stdout.strip().splitlines()[-1])
-        # lvs9_alt_vel: the 9 LVS values, the range, then the velocity estimate north, east, down.
-        estimate = obs[10:13].astype(np.float32)
-        assert np.allclose(last["velocity_estimate_ned_m_s"], estimate)
-        a = np.clip(np.array(last["action"], np.float32), -1, 1)
-        scale = np.array([5.0, 5.0, 1.0], np.float32)
-        want = a * scale
-        want[:2] = np.clip(estimate[:2] + want[:2], -5.0, 5.0)
-        assert np.max(np.abs(np.array(last["velocity_ned_m_s"]) - want)) <= 1e-5, (obs, last)
-    unclear = with_metadata(relative, tmp_path / "bad.onnx", landing__action_relative_to_velocity="yes")
-    assert_one_error_line(check(unclear), "landing.action_relative_to_velocity", "yes")
+def test_the_ugv_track_base_is_named_and_an_unknown_base_refused(tmp_path):
+    on_track = with_metadata(export_random(tmp_path / "random.onnx", seed=6), tmp_path / "track.onnx",
+                             landing__action_scale_m_s="5,5,1", landing__action_base="ugv_track")
+    obs = np.random.default_rng(6).uniform(-1.0, 3.0, size=9)
+    result = check(on_track, obs)
+    assert result.returncode == 0, result.stderr
+    assert "action base: ugv_track (north and east added to the UGV velocity" in result.stdout
+    last = json.loads(result.stdout.strip().splitlines()[-1])
+    # The first frame: no UGV seen yet, so the base is zero and the velocity the action's own.
+    a = np.clip(np.array(last["action"], np.float32), -1, 1)
+    assert np.max(np.abs(np.array(last["velocity_ned_m_s"]) - a * [5.0, 5.0, 1.0])) <= 1e-5
+    unknown = with_metadata(on_track, tmp_path / "bad.onnx", landing__action_base="velocity")
+    assert_one_error_line(check(unknown), "landing.action_base", "unknown base", "zero, ugv_track")
 
 
 def test_check_refuses_a_file_that_is_not_onnx(tmp_path):

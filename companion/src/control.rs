@@ -11,7 +11,7 @@ use lvs::lens::{Calibration, CalibrationError, Rectifier};
 use lvs::track::VehicleState;
 use lvs::{Detection, LandingVisionSystem, LvsOutput};
 
-use policy::{Contract, Policy, PolicyError};
+use policy::{Contract, Feedforward, Policy, PolicyError};
 
 /// What one period produced.
 #[derive(Debug)]
@@ -27,6 +27,8 @@ pub struct Step {
 pub struct ControlStep {
     lvs: LandingVisionSystem,
     observer: Observer,
+    /// What the policy's horizontal velocities are added to.
+    feedforward: Feedforward,
     policy: Policy,
     observation: Vec<f32>,
     /// The lens's rectifier and the last frame rectified (None: a pinhole camera).
@@ -39,6 +41,7 @@ impl ControlStep {
         Self {
             lvs,
             observer: Observer::new(c.layout, c.pinhole(), 1.0 / c.control_rate_hz),
+            feedforward: Feedforward::new(&c.action_map(), c.pinhole(), 1.0 / c.control_rate_hz),
             observation: Vec::with_capacity(c.layout.n_values()),
             policy,
             lens: None,
@@ -77,6 +80,7 @@ impl ControlStep {
     pub fn reset(&mut self) {
         self.lvs.reset();
         self.observer.reset();
+        self.feedforward.reset();
     }
 
     /// The observation of the last step.
@@ -95,11 +99,13 @@ impl ControlStep {
         };
         let lvs = self.lvs.process(frame);
         self.observer.observe(&lvs, vehicle, &mut self.observation);
+        self.feedforward.update(&lvs, vehicle);
         let action = self.policy.act(&self.observation);
-        let velocity_ned_m_s = action.as_ref().ok().map(|a| {
-            let estimate = vehicle.velocity_ned_m_s.map(|v| v as f32);
-            self.policy.contract().velocity_ned_m_s(*a, estimate.into())
-        });
+        let base_ne_m_s = self.feedforward.velocity_ne_m_s();
+        let velocity_ned_m_s = action
+            .as_ref()
+            .ok()
+            .map(|a| self.policy.contract().velocity_ned_m_s(*a, base_ne_m_s));
         Step {
             lvs,
             action,

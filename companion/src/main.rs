@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::Context;
-use policy::{Policy, ACTION_FRAME, INPUT_NAME, OUTPUT_NAME};
+use policy::{ActionBase, Policy, ACTION_FRAME, INPUT_NAME, OUTPUT_NAME};
 
 use clap::{Parser, Subcommand};
 use lvs::marker::MARKER_SIDE_M;
@@ -104,10 +104,11 @@ fn check(path: &Path, obs: Option<String>, runs: u32) -> anyhow::Result<bool> {
             s[0], s[1], s[2], f[0], f[1], f[2]
         );
     }
-    if c.action_relative_to_velocity {
+    if c.action_base == ActionBase::UgvTrack {
         println!(
-            "action relative to velocity: north and east added to PX4's velocity estimate, \
-             each sum clamped to +-scale"
+            "action base: ugv_track (north and east added to the UGV velocity the marker's \
+             track estimates, each sum clamped to +-scale; the velocity below is for a UGV \
+             not yet seen)"
         );
     }
     println!("control rate: {} Hz", c.control_rate_hz);
@@ -122,22 +123,6 @@ fn check(path: &Path, obs: Option<String>, runs: u32) -> anyhow::Result<bool> {
     for (k, v) in &c.provenance {
         println!("provenance.{k}: {v}");
     }
-    // The velocity estimate a relative policy's command adds to: the observation's own.
-    let estimate = obs.as_deref().map(|o| {
-        let field = |name: &str| {
-            c.layout
-                .fields()
-                .iter()
-                .position(|f| *f == name)
-                .map_or(0.0, |i| o[i])
-        };
-        [
-            "velocity_north_m_s",
-            "velocity_east_m_s",
-            "velocity_down_m_s",
-        ]
-        .map(field)
-    });
     let action = obs.as_deref().map(|o| policy.act(o)).transpose()?;
     let probe = obs.unwrap_or_else(|| vec![0.5; n]);
     let mut times_us = Vec::with_capacity(runs as usize);
@@ -154,14 +139,11 @@ fn check(path: &Path, obs: Option<String>, runs: u32) -> anyhow::Result<bool> {
         quantile(0.99),
         quantile(1.0)
     );
-    if let (Some(action), Some(estimate)) = (action, estimate) {
-        let mut line = serde_json::json!({
+    if let Some(action) = action {
+        let line = serde_json::json!({
             "action": action,
-            "velocity_ned_m_s": c.velocity_ned_m_s(action, estimate),
+            "velocity_ned_m_s": c.velocity_ned_m_s(action, [0.0; 2]),
         });
-        if c.action_relative_to_velocity {
-            line["velocity_estimate_ned_m_s"] = serde_json::json!(estimate);
-        }
         println!("{line}");
     }
     Ok(true)

@@ -5,6 +5,8 @@ use std::fmt::Display;
 use std::str::FromStr;
 
 use lvs::layout::ObservationLayout;
+use lvs::track::{MarkerTrack, Pinhole, TrackParams, VehicleState};
+use lvs::LvsOutput;
 
 use crate::{PolicyError, ACTION_FRAME};
 
@@ -13,7 +15,7 @@ pub mod keys {
     pub const LAYOUT: &str = "landing.layout";
     pub const ACTION_SCALE_M_S: &str = "landing.action_scale_m_s";
     pub const ACTION_FINE_SCALE_M_S: &str = "landing.action_fine_scale_m_s";
-    pub const ACTION_RELATIVE_TO_VELOCITY: &str = "landing.action_relative_to_velocity";
+    pub const ACTION_BASE: &str = "landing.action_base";
     pub const ACTION_FRAME: &str = "landing.action_frame";
     pub const CONTROL_RATE_HZ: &str = "landing.control_rate_hz";
     pub const CAMERA_WIDTH_PX: &str = "landing.camera_width_px";
@@ -43,11 +45,9 @@ pub struct Contract {
     /// linear map). Each in (0, `action_scale_m_s`]; below it, the map is the cubic of
     /// [`ActionMap::velocity_ned_m_s`]: fine commands near hover, the full scale at +-1.
     pub action_fine_scale_m_s: [f32; 3],
-    /// Whether the action's north and east velocities are added to PX4's horizontal velocity
-    /// estimate (`landing.action_relative_to_velocity`, "true" or "false"; a file without the
-    /// key: false): [`ActionMap::velocity_ned_m_s`]. A policy of such a file commands a change
-    /// of velocity, like an acceleration, and the same action centres a car at any speed.
-    pub action_relative_to_velocity: bool,
+    /// What the action's north and east velocities are added to (`landing.action_base`, one
+    /// of [`ActionBase::name`]s; a file without the key: `zero`).
+    pub action_base: ActionBase,
     /// Actions per second the policy was trained at (`landing.control_rate_hz`).
     pub control_rate_hz: f64,
     /// Camera image width the LVS state was computed from, pixels (`landing.camera_width_px`).
@@ -89,12 +89,12 @@ impl Contract {
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))
         .collect::<Vec<_>>();
-        if self.action_relative_to_velocity {
+        if self.action_base != ActionBase::Zero {
             out.insert(
                 2,
                 (
-                    keys::ACTION_RELATIVE_TO_VELOCITY.to_string(),
-                    "true".to_string(),
+                    keys::ACTION_BASE.to_string(),
+                    self.action_base.name().to_string(),
                 ),
             );
         }
@@ -157,9 +157,15 @@ impl Contract {
                 fine
             }
         };
-        let action_relative_to_velocity = match get(keys::ACTION_RELATIVE_TO_VELOCITY) {
-            Err(_) => false,
-            Ok(text) => parse(keys::ACTION_RELATIVE_TO_VELOCITY, text)?,
+        let action_base = match get(keys::ACTION_BASE) {
+            Err(_) => ActionBase::Zero,
+            Ok(text) => ActionBase::from_name(text).ok_or_else(|| {
+                let known: Vec<_> = ActionBase::ALL.iter().map(|b| b.name()).collect();
+                PolicyError::metadata(
+                    keys::ACTION_BASE,
+                    format!("unknown base {text:?} (known: {})", known.join(", ")),
+                )
+            })?,
         };
         let positive = |key: &str| -> Result<f64, PolicyError> {
             let v: f64 = parse(key, get(key)?)?;
@@ -206,7 +212,7 @@ impl Contract {
             layout,
             action_scale_m_s,
             action_fine_scale_m_s,
-            action_relative_to_velocity,
+            action_base,
             control_rate_hz: positive(keys::CONTROL_RATE_HZ)?,
             camera_width_px: pixels(keys::CAMERA_WIDTH_PX)?,
             camera_height_px: pixels(keys::CAMERA_HEIGHT_PX)?,
@@ -219,8 +225,8 @@ impl Contract {
 
     /// The camera the LVS state was computed through: the pinhole of `camera_width_px`,
     /// `camera_height_px` and `camera_fov_deg`.
-    pub fn pinhole(&self) -> lvs::track::Pinhole {
-        lvs::track::Pinhole {
+    pub fn pinhole(&self) -> Pinhole {
+        Pinhole {
             width_px: self.camera_width_px,
             height_px: self.camera_height_px,
             fov_deg: self.camera_fov_deg,
@@ -232,32 +238,55 @@ impl Contract {
         ActionMap {
             scale_m_s: self.action_scale_m_s,
             fine_scale_m_s: self.action_fine_scale_m_s,
-            relative_to_velocity: self.action_relative_to_velocity,
+            base: self.action_base,
         }
     }
 
-    /// The velocity command for an action at PX4's velocity estimate
-    /// `velocity_estimate_ned_m_s` ([`ActionMap::velocity_ned_m_s`] of
-    /// [`Contract::action_map`]). A NaN component stays NaN: check [`Policy::act`]'s result.
-    pub fn velocity_ned_m_s(
-        &self,
-        action: [f32; 3],
-        velocity_estimate_ned_m_s: [f32; 3],
-    ) -> [f32; 3] {
-        self.action_map()
-            .velocity_ned_m_s(action, velocity_estimate_ned_m_s)
+    /// The velocity command for an action on top of the base velocity `base_ne_m_s`
+    /// ([`ActionMap::velocity_ned_m_s`] of [`Contract::action_map`]). A NaN component stays
+    /// NaN: check [`Policy::act`]'s result.
+    pub fn velocity_ned_m_s(&self, action: [f32; 3], base_ne_m_s: [f32; 2]) -> [f32; 3] {
+        self.action_map().velocity_ned_m_s(action, base_ne_m_s)
+    }
+}
+
+/// What a policy's north and east velocities are added to (`landing.action_base`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ActionBase {
+    /// Nothing: the action is the velocity (`zero`).
+    Zero,
+    /// The UGV's velocity as the marker's track estimates it from the LVS's detections and
+    /// PX4's attitude, velocity and range ([`lvs::track::MarkerTrack`], bounded by the
+    /// horizontal action scale; zero until the marker is first seen) (`ugv_track`). Holding
+    /// station over the UGV is then the zero action at any UGV speed.
+    UgvTrack,
+}
+
+impl ActionBase {
+    pub const ALL: [ActionBase; 2] = [ActionBase::Zero, ActionBase::UgvTrack];
+
+    /// The name a policy file carries.
+    pub fn name(self) -> &'static str {
+        match self {
+            ActionBase::Zero => "zero",
+            ActionBase::UgvTrack => "ugv_track",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<ActionBase> {
+        Self::ALL.into_iter().find(|b| b.name() == name)
     }
 }
 
 /// How an action in [-1, 1]^3 becomes a local-NED velocity, per axis (north, east, down): the
 /// contract's `action_scale_m_s` (a full command), `action_fine_scale_m_s` (per unit near
-/// zero; equal to the scale, the map is linear) and `action_relative_to_velocity` (the
-/// horizontal command added to the velocity estimate).
+/// zero; equal to the scale, the map is linear) and `action_base` (what the horizontal
+/// command is added to, [`Feedforward`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ActionMap {
     pub scale_m_s: [f32; 3],
     pub fine_scale_m_s: [f32; 3],
-    pub relative_to_velocity: bool,
+    pub base: ActionBase,
 }
 
 impl ActionMap {
@@ -266,7 +295,7 @@ impl ActionMap {
         Self {
             scale_m_s,
             fine_scale_m_s: scale_m_s,
-            relative_to_velocity: false,
+            base: ActionBase::Zero,
         }
     }
 
@@ -284,45 +313,34 @@ impl ActionMap {
         })
     }
 
-    /// The velocity command for an action when PX4 estimates the vehicle's velocity at
-    /// `velocity_estimate_ned_m_s`: each component clamped to [-1, 1] (the tanh range) and
-    /// mapped to `f a + (s - f) a^3` m/s, with `s` of `scale_m_s` and `f` of `fine_scale_m_s`
-    /// (with `f = s`, the linear `s a`). With `relative_to_velocity`, the north and east
-    /// components are added to the estimate's and the sums clamped to +-`s`; the estimate is
-    /// not read otherwise. The action's components are (north, east, down) in local NED, so
-    /// the result is a local-NED velocity in m/s (down positive), ready for
-    /// SET_POSITION_TARGET_LOCAL_NED. A NaN component stays NaN.
-    pub fn velocity_ned_m_s(
-        &self,
-        action: [f32; 3],
-        velocity_estimate_ned_m_s: [f32; 3],
-    ) -> [f32; 3] {
+    /// The velocity command for an action on top of the base velocity `base_ne_m_s` (north,
+    /// east; [`Feedforward::velocity_ne_m_s`], zero for [`ActionBase::Zero`]): each component
+    /// clamped to [-1, 1] (the tanh range) and mapped to `f a + (s - f) a^3` m/s, with `s` of
+    /// `scale_m_s` and `f` of `fine_scale_m_s` (with `f = s`, the linear `s a`), the north and
+    /// east ones added to the base and clamped to +-`s`. The action's components are (north,
+    /// east, down) in local NED, so the result is a local-NED velocity in m/s (down
+    /// positive), ready for SET_POSITION_TARGET_LOCAL_NED. A NaN component stays NaN.
+    pub fn velocity_ned_m_s(&self, action: [f32; 3], base_ne_m_s: [f32; 2]) -> [f32; 3] {
         let mut v = self.scaled_m_s(action);
-        if self.relative_to_velocity {
-            for i in 0..2 {
-                let s = self.scale_m_s[i];
-                v[i] = (velocity_estimate_ned_m_s[i] + v[i]).clamp(-s, s);
-            }
+        for i in 0..2 {
+            let s = self.scale_m_s[i];
+            v[i] = (base_ne_m_s[i] + v[i]).clamp(-s, s);
         }
         v
     }
 
-    /// The action whose [`ActionMap::velocity_ned_m_s`] at `velocity_estimate_ned_m_s` is
+    /// The action whose [`ActionMap::velocity_ned_m_s`] on `base_ne_m_s` is
     /// `velocity_ned_m_s`, each component clamped to [-1, 1]: how a controller that computes
     /// velocities (the PID baseline) speaks a policy's contract.
     pub fn action_for_velocity_ned_m_s(
         &self,
         velocity_ned_m_s: [f64; 3],
-        velocity_estimate_ned_m_s: [f64; 3],
+        base_ne_m_s: [f64; 2],
     ) -> [f32; 3] {
         std::array::from_fn(|i| {
             let s = f64::from(self.scale_m_s[i]);
             let f = f64::from(self.fine_scale_m_s[i]);
-            let v = if self.relative_to_velocity && i < 2 {
-                velocity_ned_m_s[i] - velocity_estimate_ned_m_s[i]
-            } else {
-                velocity_ned_m_s[i]
-            };
+            let v = velocity_ned_m_s[i] - base_ne_m_s.get(i).copied().unwrap_or(0.0);
             let a = if f == s {
                 v / s
             } else {
@@ -334,6 +352,57 @@ impl ActionMap {
             };
             a.clamp(-1.0, 1.0) as f32
         })
+    }
+}
+
+/// The base velocity of an [`ActionMap`], frame by frame: one per flight, updated with every
+/// frame's LVS output before the action of that frame is mapped.
+#[derive(Clone, Debug)]
+pub struct Feedforward {
+    /// The UGV's track for [`ActionBase::UgvTrack`]; none for [`ActionBase::Zero`].
+    track: Option<MarkerTrack>,
+}
+
+impl Feedforward {
+    /// The feedforward of `map` for frames of `camera`, one every `dt_s`.
+    pub fn new(map: &ActionMap, camera: Pinhole, dt_s: f64) -> Self {
+        let track = match map.base {
+            ActionBase::Zero => None,
+            ActionBase::UgvTrack => Some(MarkerTrack::new(
+                TrackParams {
+                    target_speed_limit_m_s: f64::from(map.scale_m_s[0].min(map.scale_m_s[1])),
+                    ..TrackParams::default()
+                },
+                camera,
+                dt_s,
+            )),
+        };
+        Self { track }
+    }
+
+    /// Forgets the flight.
+    pub fn reset(&mut self) {
+        if let Some(track) = &mut self.track {
+            track.reset();
+        }
+    }
+
+    /// One frame: its LVS output and what PX4 says of the vehicle.
+    pub fn update(&mut self, lvs: &LvsOutput, vehicle: &VehicleState) {
+        if let Some(track) = &mut self.track {
+            track.update(lvs, vehicle);
+        }
+    }
+
+    /// The base velocity now, north and east, m/s.
+    pub fn velocity_ne_m_s(&self) -> [f32; 2] {
+        self.track
+            .as_ref()
+            .and_then(MarkerTrack::estimate)
+            .map_or([0.0; 2], |t| {
+                let v = t.target_velocity_ne_m_s;
+                [v.x as f32, v.y as f32]
+            })
     }
 }
 
@@ -373,7 +442,7 @@ mod tests {
             layout: ObservationLayout::Lvs9AltVel,
             action_scale_m_s: [2.0, 2.0, 1.0],
             action_fine_scale_m_s: [2.0, 2.0, 1.0],
-            action_relative_to_velocity: false,
+            action_base: ActionBase::Zero,
             control_rate_hz: 30.0,
             camera_width_px: 320,
             camera_height_px: 240,
@@ -401,7 +470,7 @@ mod tests {
         let odd = Contract {
             action_scale_m_s: [0.1, 1.0 / 3.0, 2.5e-3],
             action_fine_scale_m_s: [0.05, 1.0 / 3.0, 1e-3],
-            action_relative_to_velocity: true,
+            action_base: ActionBase::UgvTrack,
             control_rate_hz: 1.0 / 7.0,
             camera_fov_deg: 87.123456789,
             marker_side_m: 0.3,
@@ -440,7 +509,7 @@ mod tests {
             (keys::ACTION_FINE_SCALE_M_S, "2,2"),
             (keys::ACTION_FINE_SCALE_M_S, "2,0,1"),
             (keys::ACTION_FINE_SCALE_M_S, "2,3,1"),
-            (keys::ACTION_RELATIVE_TO_VELOCITY, "yes"),
+            (keys::ACTION_BASE, "velocity"),
             (keys::ACTION_FRAME, "body_frd"),
             (keys::CONTROL_RATE_HZ, "fast"),
             (keys::CONTROL_RATE_HZ, "0"),
@@ -477,47 +546,84 @@ mod tests {
     }
 
     #[test]
-    fn velocity_is_the_clamped_action_times_the_scale() {
+    fn velocity_is_the_clamped_action_times_the_scale_on_its_base() {
         let c = contract();
-        // The estimate is not read.
-        let moving = [1.5, -3.0, 0.5];
         assert_eq!(
-            c.velocity_ned_m_s([0.5, -0.25, 1.0], moving),
+            c.velocity_ned_m_s([0.5, -0.25, 1.0], [0.0; 2]),
             [1.0, -0.5, 1.0]
         );
         assert_eq!(
-            c.velocity_ned_m_s([3.0, -7.0, -1.5], moving),
+            c.velocity_ned_m_s([3.0, -7.0, -1.5], [0.0; 2]),
             [2.0, -2.0, -1.0]
         );
         assert_eq!(
             c.action_map()
-                .action_for_velocity_ned_m_s([1.0, -0.5, 3.0], [9.0; 3]),
+                .action_for_velocity_ned_m_s([1.0, -0.5, 3.0], [0.0; 2]),
             [0.5, -0.25, 1.0]
+        );
+        // North 1.5 + 1, clamped to the scale's 2; east -1 - 0.5; down the action's own.
+        let base = [1.5, -1.0];
+        assert_eq!(
+            c.velocity_ned_m_s([0.5, -0.25, 0.5], base),
+            [2.0, -1.5, 0.5]
+        );
+        assert_eq!(c.velocity_ned_m_s([0.0; 3], base), [1.5, -1.0, 0.0]);
+        assert_eq!(
+            c.action_map()
+                .action_for_velocity_ned_m_s([1.0, -1.5, 0.5], base.map(f64::from)),
+            [-0.25, -0.25, 0.5]
         );
     }
 
-    #[test]
-    fn a_relative_map_adds_the_horizontal_command_to_the_velocity_estimate_within_the_scale() {
-        let c = Contract {
-            action_scale_m_s: [5.0, 5.0, 1.0],
-            action_fine_scale_m_s: [5.0, 5.0, 1.0],
-            action_relative_to_velocity: true,
-            ..contract()
+    /// A level UAV at 3.5 m over a UGV driving north at 1.5 m/s from 3 m behind it, 10 frames
+    /// a second: the marker's pixel in each frame.
+    fn ugv_passing_below() -> Vec<(LvsOutput, VehicleState)> {
+        let camera = contract().pinhole();
+        let f = camera.focal_length_px();
+        let vehicle = VehicleState {
+            attitude: nalgebra::UnitQuaternion::identity(),
+            velocity_ned_m_s: nalgebra::Vector3::zeros(),
+            range_m: Some(3.5),
         };
-        let estimate = [3.0, -1.0, 0.4];
-        // North 3 + 2.5, clamped to 5; east -1 - 1.25; down the action's own 0.5.
-        assert_eq!(
-            c.velocity_ned_m_s([0.5, -0.25, 0.5], estimate),
-            [5.0, -2.25, 0.5]
+        (0..40)
+            .map(|i| {
+                let north_m = -3.0 + 0.15 * f64::from(i);
+                let row = 119.5 - north_m * f / 3.5;
+                (LvsOutput::found_at([159.5, row as f32]), vehicle)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_ugv_track_base_is_the_ugvs_velocity_within_the_scale_and_zero_is_zero() {
+        let track = ActionMap {
+            base: ActionBase::UgvTrack,
+            ..contract().action_map()
+        };
+        let slow = ActionMap {
+            scale_m_s: [1.0, 1.0, 1.0],
+            fine_scale_m_s: [1.0, 1.0, 1.0],
+            ..track
+        };
+        let base = |map: &ActionMap| {
+            let mut ff = Feedforward::new(map, contract().pinhole(), 0.1);
+            assert_eq!(ff.velocity_ne_m_s(), [0.0; 2], "nothing seen yet");
+            for (lvs, vehicle) in ugv_passing_below() {
+                ff.update(&lvs, &vehicle);
+            }
+            let v = ff.velocity_ne_m_s();
+            ff.reset();
+            assert_eq!(ff.velocity_ne_m_s(), [0.0; 2], "a new flight");
+            v
+        };
+        let [north, east] = base(&track);
+        assert!(
+            (north - 1.5).abs() < 0.1 && east.abs() < 1e-6,
+            "{north} {east}"
         );
-        // Holding the estimate is the zero action, at any speed.
-        assert_eq!(c.velocity_ned_m_s([0.0; 3], estimate), [3.0, -1.0, 0.0]);
-        let back = c
-            .action_map()
-            .action_for_velocity_ned_m_s([4.0, -2.25, 0.5], estimate.map(f64::from));
-        assert_eq!(back, [0.2, -0.25, 0.5]);
-        let [n, ..] = c.velocity_ned_m_s([0.0; 3], [f32::NAN, 0.0, 0.0]);
-        assert!(n.is_nan(), "an unknown estimate stays unknown");
+        let [north, _] = base(&slow);
+        assert!((north - 1.0).abs() < 1e-6, "bounded by the scale: {north}");
+        assert_eq!(base(&contract().action_map()), [0.0; 2]);
     }
 
     #[test]
@@ -527,7 +633,7 @@ mod tests {
             action_fine_scale_m_s: [2.0, 2.0, 1.0],
             ..contract()
         };
-        let still = [0.0; 3];
+        let still = [0.0; 2];
         // 2 a + 3 a^3 north and east, the linear a down.
         assert_eq!(
             c.velocity_ned_m_s([1.0, -1.0, 0.5], still),
@@ -542,11 +648,11 @@ mod tests {
         let map = c.action_map();
         for a in [-1.0, -0.73, -0.2, -1e-3, 0.0, 0.05, 0.4, 0.99] {
             let v = c.velocity_ned_m_s([a, a, a], still).map(f64::from);
-            let back = map.action_for_velocity_ned_m_s(v, [0.0; 3]);
+            let back = map.action_for_velocity_ned_m_s(v, [0.0; 2]);
             assert!(back.iter().all(|b| (b - a).abs() < 1e-5), "{a}: {back:?}");
         }
         assert_eq!(
-            map.action_for_velocity_ned_m_s([9.0, -9.0, 0.0], [0.0; 3]),
+            map.action_for_velocity_ned_m_s([9.0, -9.0, 0.0], [0.0; 2]),
             [1.0, -1.0, 0.0]
         );
     }

@@ -20,7 +20,7 @@ mod contract;
 pub mod onnx;
 mod runtime;
 
-pub use contract::{keys, ActionMap, Contract};
+pub use contract::{keys, ActionBase, ActionMap, Contract, Feedforward};
 pub use runtime::{Policy, PolicyError, MAX_POLICY_VALUES};
 
 /// The input's name in a policy file.

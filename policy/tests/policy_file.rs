@@ -19,7 +19,7 @@ fn contract(layout: ObservationLayout) -> Contract {
         layout,
         action_scale_m_s: [2.0, 2.0, 1.0],
         action_fine_scale_m_s: [2.0, 2.0, 1.0],
-        action_relative_to_velocity: false,
+        action_base: policy::ActionBase::Zero,
         control_rate_hz: 10.0,
         camera_width_px: 640,
         camera_height_px: 480,

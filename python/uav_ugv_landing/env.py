@@ -17,7 +17,7 @@ def _spaces(native):
     """The observation space of the layout (each value's range from the Rust layout: the 3x3
     state in [0, 1], the range, velocity estimates unbounded) and the action space: velocity
     references north, east, down in [-1, 1] (mapped to m/s by the env's action_scale_m_s and action_fine_scale_m_s,
-    added to the velocity estimate north and east with action_relative_to_velocity)."""
+    added north and east to the UGV's tracked velocity with action_base = "ugv_track")."""
     bounds = np.array(native.bounds, dtype=np.float32).reshape(-1, 2)
     observation = spaces.Box(bounds[:, 0], bounds[:, 1], dtype=np.float32)
     action = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)

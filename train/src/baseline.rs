@@ -19,7 +19,7 @@
 use lvs::track::{MarkerTrack, Pinhole, TrackParams, VehicleState};
 use lvs::LvsOutput;
 use nalgebra::Vector2;
-use policy::ActionMap;
+use policy::{ActionMap, Feedforward};
 use serde::{Deserialize, Serialize};
 
 /// The gains and limits, with the values the baseline was tuned to (`evaluate --controller
@@ -89,6 +89,8 @@ pub struct PidController {
     params: PidParams,
     /// How its velocities become actions (the action map of the policy contract it speaks).
     actions: ActionMap,
+    /// The base its actions are added to, as the env or companion that flies them tracks it.
+    feedforward: Feedforward,
     track: MarkerTrack,
     last_down_m_s: f64,
 }
@@ -99,6 +101,7 @@ impl PidController {
     pub fn new(params: PidParams, camera: Pinhole, actions: ActionMap, dt_s: f64) -> Self {
         Self {
             actions,
+            feedforward: Feedforward::new(&actions, camera, dt_s),
             track: MarkerTrack::new(
                 TrackParams {
                     target_speed_limit_m_s: params.ugv_speed_limit_m_s,
@@ -115,6 +118,7 @@ impl PidController {
     /// Forgets the flight (a new episode).
     pub fn reset(&mut self) {
         self.track.reset();
+        self.feedforward.reset();
         self.last_down_m_s = 0.0;
     }
 
@@ -122,6 +126,7 @@ impl PidController {
     /// vehicle.
     pub fn act(&mut self, lvs: &LvsOutput, vehicle: &VehicleState) -> [f32; 3] {
         self.track.update(lvs, vehicle);
+        self.feedforward.update(lvs, vehicle);
         let p = &self.params;
         let velocity_ne_m_s = vehicle.velocity_ned_m_s.xy();
         let estimate = self.track.estimate();
@@ -155,7 +160,7 @@ impl PidController {
         self.last_down_m_s = down_m_s;
         self.actions.action_for_velocity_ned_m_s(
             [horizontal.x, horizontal.y, down_m_s],
-            vehicle.velocity_ned_m_s.into(),
+            self.feedforward.velocity_ne_m_s().map(f64::from),
         )
     }
 }
@@ -164,6 +169,7 @@ impl PidController {
 mod tests {
     use super::*;
     use nalgebra::{UnitQuaternion, Vector3};
+    use policy::ActionBase;
 
     /// The pixel coordinates below are for this 320x240, 120 deg camera.
     const CAMERA: Pinhole = Pinhole {
@@ -264,34 +270,36 @@ mod tests {
     }
 
     #[test]
-    fn commands_the_same_velocities_through_a_cubic_or_relative_action_map() {
+    fn commands_the_same_velocities_through_a_cubic_map_or_on_the_ugv_track() {
         let linear = ActionMap::linear([5.0, 5.0, 1.0]);
         let cubic = ActionMap {
             fine_scale_m_s: [2.0, 2.0, 1.0],
             ..linear
         };
-        let relative = ActionMap {
-            relative_to_velocity: true,
+        let on_track = ActionMap {
+            base: ActionBase::UgvTrack,
             ..cubic
         };
         let car = vehicle(3.0, Some(2.0));
-        let estimate: [f32; 3] = car.velocity_ned_m_s.map(|v| v as f32).into();
         let fly = |map: &ActionMap| {
             let params = PidParams {
                 ugv_speed_limit_m_s: 5.0,
                 ..PidParams::default()
             };
             let mut pid = PidController::new(params, CAMERA, *map, 0.1);
+            // What the env or the companion adds to the actions, tracked on the same frames.
+            let mut flown = Feedforward::new(map, CAMERA, 0.1);
             (0..40)
                 .map(|i| {
-                    let x = 100.0 + i as f32 * 2.0;
-                    let action = pid.act(&LvsOutput::found_at([x, 90.0]), &car);
-                    map.velocity_ned_m_s(action, estimate)
+                    let lvs = LvsOutput::found_at([100.0 + i as f32 * 2.0, 90.0]);
+                    let action = pid.act(&lvs, &car);
+                    flown.update(&lvs, &car);
+                    map.velocity_ned_m_s(action, flown.velocity_ne_m_s())
                 })
                 .collect::<Vec<_>>()
         };
         let through_linear = fly(&linear);
-        for other in [fly(&cubic), fly(&relative)] {
+        for other in [fly(&cubic), fly(&on_track)] {
             for (l, c) in through_linear.iter().zip(&other) {
                 assert!(
                     l.iter().zip(c).all(|(l, c)| (l - c).abs() < 1e-4),

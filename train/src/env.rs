@@ -24,7 +24,7 @@ use lvs::state::{StateParams, STATE_LEN};
 use lvs::track::VehicleState;
 use lvs::{DetectorParams, LandingVisionSystem, LvsOutput, MarkerTemplate};
 use nalgebra::Vector3;
-use policy::{ActionMap, Contract};
+use policy::{ActionBase, ActionMap, Contract, Feedforward};
 use serde::{Deserialize, Serialize};
 use sitl::autopilot::{Autopilot, VehicleView};
 use sitl::camera::{Camera, CameraError, CameraParams, Scene};
@@ -155,12 +155,11 @@ pub struct EnvParams {
     /// `[5, 5, 1]` commands as finely as the 2 m/s map near hover and 5 m/s at full.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub action_fine_scale_m_s: Option<[f32; 3]>,
-    /// Add the action's north and east velocities to PX4's velocity estimate, the sums clamped
-    /// to +-`action_scale_m_s` (default false: the action is the velocity): the policy commands
-    /// a change of velocity, and what centres the marker over a slow UGV centres it over a
-    /// fast one (`policy::ActionMap::velocity_ned_m_s`).
-    #[serde(skip_serializing_if = "std::ops::Not::not")]
-    pub action_relative_to_velocity: bool,
+    /// What the action's north and east velocities are added to, the sums clamped to
+    /// +-`action_scale_m_s` (default `zero`: the action is the velocity; `ugv_track`: the
+    /// UGV's velocity as the marker's track estimates it, `policy::ActionBase`).
+    #[serde(with = "base_name", skip_serializing_if = "is_zero_base")]
+    pub action_base: ActionBase,
     /// Take-off altitude above home, m (default 3.5, paper section 4.1). The UGV starts when
     /// the UAV reaches it: it replaces the spec's `ugv_start_altitude_m`.
     pub takeoff_altitude_m: f64,
@@ -203,7 +202,7 @@ impl Default for EnvParams {
             layout: ObservationLayout::Lvs9,
             action_scale_m_s: [2.0, 2.0, 1.0],
             action_fine_scale_m_s: None,
-            action_relative_to_velocity: false,
+            action_base: ActionBase::Zero,
             takeoff_altitude_m: 3.5,
             max_episode_s: 30.0,
             reward: RewardParams::default(),
@@ -230,6 +229,31 @@ mod layout_name {
             let known: Vec<_> = ObservationLayout::ALL.iter().map(|l| l.name()).collect();
             D::Error::custom(format!(
                 "unknown layout `{name}` (known: {})",
+                known.join(", ")
+            ))
+        })
+    }
+}
+
+fn is_zero_base(base: &ActionBase) -> bool {
+    *base == ActionBase::Zero
+}
+
+/// Serde for an action base as its name (`zero`, `ugv_track`).
+mod base_name {
+    use policy::ActionBase;
+    use serde::{de::Error, Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(base: &ActionBase, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(base.name())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<ActionBase, D::Error> {
+        let name = String::deserialize(d)?;
+        ActionBase::from_name(&name).ok_or_else(|| {
+            let known: Vec<_> = ActionBase::ALL.iter().map(|b| b.name()).collect();
+            D::Error::custom(format!(
+                "unknown action base `{name}` (known: {})",
                 known.join(", ")
             ))
         })
@@ -342,12 +366,12 @@ impl EnvParams {
     }
 
     /// How this env's actions become velocities (`action_scale_m_s`, `action_fine_scale_m_s`,
-    /// `action_relative_to_velocity`).
+    /// `action_base`).
     pub fn action_map(&self) -> ActionMap {
         ActionMap {
             scale_m_s: self.action_scale_m_s,
             fine_scale_m_s: self.action_fine_scale_m_s.unwrap_or(self.action_scale_m_s),
-            relative_to_velocity: self.action_relative_to_velocity,
+            base: self.action_base,
         }
     }
 
@@ -357,7 +381,7 @@ impl EnvParams {
             layout: self.layout,
             action_scale_m_s: self.action_scale_m_s,
             action_fine_scale_m_s: self.action_fine_scale_m_s.unwrap_or(self.action_scale_m_s),
-            action_relative_to_velocity: self.action_relative_to_velocity,
+            action_base: self.action_base,
             control_rate_hz: self.control_rate_hz,
             camera_width_px: self.camera.width_px,
             camera_height_px: self.camera.height_px,
@@ -391,7 +415,7 @@ impl EnvParams {
             action_scale_m_s: contract.action_scale_m_s,
             action_fine_scale_m_s: (contract.action_fine_scale_m_s != contract.action_scale_m_s)
                 .then_some(contract.action_fine_scale_m_s),
-            action_relative_to_velocity: contract.action_relative_to_velocity,
+            action_base: contract.action_base,
             ..EnvParams::default()
         };
         params.validate()?;
@@ -422,6 +446,8 @@ pub struct LandingEnv {
     params: EnvParams,
     /// How its actions become velocities.
     actions: ActionMap,
+    /// What the actions' horizontal velocities are added to.
+    feedforward: Feedforward,
     world_params: WorldParams,
     px4: Params,
     camera: Camera,
@@ -498,6 +524,11 @@ impl LandingEnv {
             last_action: [0.0; 3],
             end: None,
             actions: params.action_map(),
+            feedforward: Feedforward::new(
+                &params.action_map(),
+                params.camera.pinhole(),
+                params.control_dt_s(),
+            ),
             params,
         };
         env.reset(&spec, 0);
@@ -522,6 +553,7 @@ impl LandingEnv {
         self.last_action = [0.0; 3];
         self.lvs.reset();
         self.observer.reset();
+        self.feedforward.reset();
         if self.params.camera.noise_std > 0.0 || spec.sensor_noise_std > 0.0 {
             self.camera = self.camera_at_start.clone();
         }
@@ -575,6 +607,7 @@ impl LandingEnv {
         let vehicle = self.vehicle();
         self.observer
             .observe(&self.lvs_output, &vehicle, &mut self.obs);
+        self.feedforward.update(&self.lvs_output, &vehicle);
     }
 
     /// What PX4 would tell the companion of the vehicle now: the estimate's attitude and
@@ -653,8 +686,9 @@ impl LandingEnv {
                 end: self.end,
             };
         }
-        let estimate = self.vehicle().velocity_ned_m_s.map(|v| v as f32);
-        let v = self.actions.velocity_ned_m_s(action, estimate.into());
+        let v = self
+            .actions
+            .velocity_ned_m_s(action, self.feedforward.velocity_ne_m_s());
         let setpoint = TrajectorySetpoint::velocity(
             Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])),
             f64::NAN,
@@ -863,7 +897,7 @@ mod tests {
         };
         let contract = params.contract(BTreeMap::from([("algo".into(), "td3".into())]));
         assert_eq!(
-            contract.velocity_ned_m_s([0.5, -3.0, 1.0], [0.0; 3]),
+            contract.velocity_ned_m_s([0.5, -3.0, 1.0], [0.0; 2]),
             [1.0, -2.0, 1.0]
         );
         assert_eq!(
@@ -877,7 +911,7 @@ mod tests {
         };
         let car_contract = car.contract(BTreeMap::new());
         assert_eq!(
-            car_contract.velocity_ned_m_s([1.0, 0.5, 1.0], [0.0; 3]),
+            car_contract.velocity_ned_m_s([1.0, 0.5, 1.0], [0.0; 2]),
             [5.0, 1.375, 1.0]
         );
         assert_eq!(
@@ -885,11 +919,11 @@ mod tests {
             car
         );
         let relative = EnvParams {
-            action_relative_to_velocity: true,
+            action_base: ActionBase::UgvTrack,
             ..car
         };
         let relative_contract = relative.contract(BTreeMap::new());
-        assert!(relative_contract.action_relative_to_velocity);
+        assert_eq!(relative_contract.action_base, ActionBase::UgvTrack);
         assert_eq!(
             EnvParams::from_contract(&relative_contract).expect("meets it"),
             relative
@@ -944,39 +978,30 @@ mod tests {
     }
 
     #[test]
-    fn a_relative_action_map_accelerates_on_a_small_command_and_holds_speed_on_none() {
-        let mut env = LandingEnv::new(EnvParams {
-            action_scale_m_s: [5.0, 5.0, 1.0],
-            action_fine_scale_m_s: Some([2.0, 2.0, 1.0]),
-            action_relative_to_velocity: true,
-            max_episode_s: 10.0,
-            ..EnvParams::default()
-        })
-        .expect("valid");
-        env.reset(&spec("a", 1), 1);
-        let north_m_s = |env: &LandingEnv| env.world().uav().velocity_ned_m_s.x;
-        // 0.42 m/s more than the estimate on every step, for 3 s: a steady acceleration.
-        let mut push = |steps: usize, env: &mut LandingEnv| {
-            for _ in 0..steps {
-                env.step([0.2, 0.0, 0.0]);
+    fn on_the_ugv_track_base_the_zero_action_follows_the_ugv() {
+        // Scenario a's UGV drives off from 1.5 m ahead; the zero action, held for 8 s.
+        let velocity_gap_m_s = |action_base: ActionBase| {
+            let mut env = LandingEnv::new(EnvParams {
+                action_base,
+                max_episode_s: 10.0,
+                ..EnvParams::default()
+            })
+            .expect("valid");
+            env.reset(&spec("a", 1), 1);
+            for _ in 0..80 {
+                env.step([0.0; 3]);
             }
-            north_m_s(env)
+            let world = env.world();
+            (world.ugv().velocity_ned_m_s() - world.uav().velocity_ned_m_s)
+                .xy()
+                .norm()
         };
-        let (at_1_5_s, after_push) = (push(15, &mut env), push(15, &mut env));
-        assert!(
-            at_1_5_s > 0.5 && after_push > at_1_5_s + 0.5,
-            "a 0.42 m/s command keeps accelerating: {at_1_5_s} then {after_push}"
+        let (still, following) = (
+            velocity_gap_m_s(ActionBase::Zero),
+            velocity_gap_m_s(ActionBase::UgvTrack),
         );
-        for _ in 0..20 {
-            env.step([0.0; 3]);
-        }
-        let held = north_m_s(&env);
-        assert!((held - after_push).abs() < 0.5, "{after_push} -> {held}");
-        for _ in 0..30 {
-            env.step([1.0, 0.0, 0.0]);
-        }
-        let capped = north_m_s(&env);
-        assert!(capped < 5.1, "the sum is clamped to the scale: {capped}");
+        assert!(still > 0.5, "the zero base hovers: {still} m/s behind");
+        assert!(following < 0.15, "{following} m/s off the UGV's velocity");
     }
 
     #[test]
