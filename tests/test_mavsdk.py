@@ -32,7 +32,9 @@ def test_mavsdk_connects_arms_takes_off_flies_offboard_and_lands(start_sitl):
         telemetry, action, offboard = Telemetry(system), Action(system), Offboard(system)
         wait_until("health_all_ok (sensors, local position, home)", telemetry.health_all_ok, 10)
         assert telemetry.flight_mode() == FlightMode.HOLD
-        assert telemetry.landed_state() == LandedState.ON_GROUND
+        # UNKNOWN until MAVSDK's first EXTENDED_SYS_STATE, which may come after the health.
+        wait_until("landed state on the ground",
+                   lambda: telemetry.landed_state() == LandedState.ON_GROUND, 2)
 
         action.set_takeoff_altitude(3.5)  # MIS_TAKEOFF_ALT over the param protocol
         action.arm()
