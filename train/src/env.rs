@@ -144,7 +144,7 @@ pub struct EnvParams {
     /// the env renders one frame per control step.
     pub camera: CameraParams,
     /// What the policy sees (default `lvs9`, the paper's 9 values).
-    #[serde(with = "layout_name")]
+    #[serde(with = "by_name")]
     pub layout: ObservationLayout,
     /// Velocity of a full-scale action (+-1) per axis (N, E, D), m/s (default [2, 2, 1]: within
     /// PX4's MPC_XY_VEL_MAX of 12 and MPC_Z_VEL_MAX_DN of 1.5; the UGV's top speed is 1 m/s).
@@ -158,7 +158,7 @@ pub struct EnvParams {
     /// What the action's north and east velocities are added to, the sums clamped to
     /// +-`action_scale_m_s` (default `zero`: the action is the velocity; `ugv_track`: the
     /// UGV's velocity as the marker's track estimates it, `policy::ActionBase`).
-    #[serde(with = "base_name", skip_serializing_if = "is_zero_base")]
+    #[serde(with = "by_name", skip_serializing_if = "is_zero_base")]
     pub action_base: ActionBase,
     /// Take-off altitude above home, m (default 3.5, paper section 4.1). The UGV starts when
     /// the UAV reaches it: it replaces the spec's `ugv_start_altitude_m`.
@@ -214,50 +214,59 @@ impl Default for EnvParams {
     }
 }
 
-/// Serde for a layout as its name (`lvs9`, `lvs9_alt_vel`, `lvs9_track`, `lvs9_alt_vel_h3`).
-mod layout_name {
-    use lvs::layout::ObservationLayout;
+/// A value known by one of a fixed set of names in config files (a layout, an action base).
+trait Named: Copy + Sized + 'static {
+    /// What the names name, for the error of an unknown one ("layout").
+    const WHAT: &'static str;
+    const ALL: &'static [Self];
+    fn name(self) -> &'static str;
+}
+
+impl Named for ObservationLayout {
+    const WHAT: &'static str = "layout";
+    const ALL: &'static [Self] = &ObservationLayout::ALL;
+    fn name(self) -> &'static str {
+        ObservationLayout::name(self)
+    }
+}
+
+impl Named for ActionBase {
+    const WHAT: &'static str = "action base";
+    const ALL: &'static [Self] = &ActionBase::ALL;
+    fn name(self) -> &'static str {
+        ActionBase::name(self)
+    }
+}
+
+/// Serde for a [`Named`] value as its name (a layout: `lvs9`, `lvs9_alt_vel`, `lvs9_track`,
+/// `lvs9_alt_vel_h3`; an action base: `zero`, `ugv_track`).
+mod by_name {
+    use super::Named;
     use serde::{de::Error, Deserialize, Deserializer, Serializer};
 
-    pub fn serialize<S: Serializer>(layout: &ObservationLayout, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(layout.name())
+    pub fn serialize<T: Named, S: Serializer>(value: &T, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(value.name())
     }
 
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<ObservationLayout, D::Error> {
+    pub fn deserialize<'de, T: Named, D: Deserializer<'de>>(d: D) -> Result<T, D::Error> {
         let name = String::deserialize(d)?;
-        ObservationLayout::from_name(&name).ok_or_else(|| {
-            let known: Vec<_> = ObservationLayout::ALL.iter().map(|l| l.name()).collect();
-            D::Error::custom(format!(
-                "unknown layout `{name}` (known: {})",
-                known.join(", ")
-            ))
-        })
+        T::ALL
+            .iter()
+            .copied()
+            .find(|v| v.name() == name)
+            .ok_or_else(|| {
+                let known: Vec<_> = T::ALL.iter().map(|v| v.name()).collect();
+                D::Error::custom(format!(
+                    "unknown {} `{name}` (known: {})",
+                    T::WHAT,
+                    known.join(", ")
+                ))
+            })
     }
 }
 
 fn is_zero_base(base: &ActionBase) -> bool {
     *base == ActionBase::Zero
-}
-
-/// Serde for an action base as its name (`zero`, `ugv_track`).
-mod base_name {
-    use policy::ActionBase;
-    use serde::{de::Error, Deserialize, Deserializer, Serializer};
-
-    pub fn serialize<S: Serializer>(base: &ActionBase, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(base.name())
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<ActionBase, D::Error> {
-        let name = String::deserialize(d)?;
-        ActionBase::from_name(&name).ok_or_else(|| {
-            let known: Vec<_> = ActionBase::ALL.iter().map(|b| b.name()).collect();
-            D::Error::custom(format!(
-                "unknown action base `{name}` (known: {})",
-                known.join(", ")
-            ))
-        })
-    }
 }
 
 /// Why an environment cannot be built.
@@ -1300,16 +1309,30 @@ mod tests {
         let text = toml::to_string(&params).expect("serialises");
         assert!(text.contains("layout = \"lvs9_alt_vel\""), "{text}");
         assert!(!text.contains("action_fine_scale_m_s"), "linear: {text}");
+        assert!(!text.contains("action_base"), "on zero: {text}");
         assert_eq!(toml::from_str::<EnvParams>(&text).expect("parses"), params);
-        let cubic = EnvParams {
+        let car = EnvParams {
             action_scale_m_s: [5.0, 5.0, 1.0],
             action_fine_scale_m_s: Some([2.0, 2.0, 1.0]),
+            action_base: ActionBase::UgvTrack,
             ..params
         };
-        let text = toml::to_string(&cubic).expect("serialises");
-        assert_eq!(toml::from_str::<EnvParams>(&text).expect("parses"), cubic);
-        let unknown = toml::from_str::<EnvParams>("layout = \"lvs10\"");
-        assert!(unknown.is_err());
+        let text = toml::to_string(&car).expect("serialises");
+        assert!(text.contains("action_base = \"ugv_track\""), "{text}");
+        assert_eq!(toml::from_str::<EnvParams>(&text).expect("parses"), car);
+        for (line, known) in [
+            (
+                "layout = \"lvs10\"",
+                "unknown layout `lvs10` (known: lvs9, ",
+            ),
+            (
+                "action_base = \"velocity\"",
+                "unknown action base `velocity` (known: zero, ugv_track)",
+            ),
+        ] {
+            let message = toml::from_str::<EnvParams>(line).unwrap_err().to_string();
+            assert!(message.contains(known), "{message}");
+        }
     }
 
     /// A shipped calibration (`cameras/`).
