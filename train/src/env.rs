@@ -220,6 +220,7 @@ trait Named: Copy + Sized + 'static {
     const WHAT: &'static str;
     const ALL: &'static [Self];
     fn name(self) -> &'static str;
+    fn from_name(name: &str) -> Option<Self>;
 }
 
 impl Named for ObservationLayout {
@@ -228,6 +229,9 @@ impl Named for ObservationLayout {
     fn name(self) -> &'static str {
         ObservationLayout::name(self)
     }
+    fn from_name(name: &str) -> Option<Self> {
+        ObservationLayout::from_name(name)
+    }
 }
 
 impl Named for ActionBase {
@@ -235,6 +239,9 @@ impl Named for ActionBase {
     const ALL: &'static [Self] = &ActionBase::ALL;
     fn name(self) -> &'static str {
         ActionBase::name(self)
+    }
+    fn from_name(name: &str) -> Option<Self> {
+        ActionBase::from_name(name)
     }
 }
 
@@ -250,18 +257,14 @@ mod by_name {
 
     pub fn deserialize<'de, T: Named, D: Deserializer<'de>>(d: D) -> Result<T, D::Error> {
         let name = String::deserialize(d)?;
-        T::ALL
-            .iter()
-            .copied()
-            .find(|v| v.name() == name)
-            .ok_or_else(|| {
-                let known: Vec<_> = T::ALL.iter().map(|v| v.name()).collect();
-                D::Error::custom(format!(
-                    "unknown {} `{name}` (known: {})",
-                    T::WHAT,
-                    known.join(", ")
-                ))
-            })
+        T::from_name(&name).ok_or_else(|| {
+            let known: Vec<_> = T::ALL.iter().map(|v| v.name()).collect();
+            D::Error::custom(format!(
+                "unknown {} `{name}` (known: {})",
+                T::WHAT,
+                known.join(", ")
+            ))
+        })
     }
 }
 
@@ -386,11 +389,12 @@ impl EnvParams {
 
     /// The policy contract of a policy trained in this env, with `provenance` (algo, seed, ...).
     pub fn contract(&self, provenance: BTreeMap<String, String>) -> Contract {
+        let actions = self.action_map();
         Contract {
             layout: self.layout,
-            action_scale_m_s: self.action_scale_m_s,
-            action_fine_scale_m_s: self.action_fine_scale_m_s.unwrap_or(self.action_scale_m_s),
-            action_base: self.action_base,
+            action_scale_m_s: actions.scale_m_s,
+            action_fine_scale_m_s: actions.fine_scale_m_s,
+            action_base: actions.base,
             control_rate_hz: self.control_rate_hz,
             camera_width_px: self.camera.width_px,
             camera_height_px: self.camera.height_px,
